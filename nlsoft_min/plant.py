@@ -1,0 +1,279 @@
+"""The simulated soft actuator (the "twin") standing in for the paper's rig.
+
+Paper, "Experimental Setup": a polyurethane mesh, two Dynamixel RX-64 servos pulling
+Kevlar tendons, eleven light-lace channels, motion capture for ground truth. No rig is
+attached here, so this lumped model reproduces the effects the controller exists to
+handle: slack tendons, hardening stiffness and damping, hysteresis (Bouc-Wen), creep
+(Maxwell branches), a load at the end effector and noisy, saturating, drifting sensors
+with an electromagnetic-disturbance mode. Every equation, unit and value is written
+out in docs/plant.md; the names below match that page.
+
+State per plant of a batch (B plants in parallel, all arrays lead with B):
+    theta (B, 2) servo angle [rad]      x (B, 3) end-effector displacement [mm]
+    v (B, 3) velocity [mm/s]            z (B, 3) Bouc-Wen hysteretic displacement [mm]
+    q (B, 2, 3) creep-branch forces [N] drift (B, 11) sensor drift [fraction of full scale]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DT_S = 1.0 / 120.0  # sampling period of the rig [s] (paper: 8.33 ms)
+M_SERVOS = 2  # m, number of servos / tendons
+N_AXES = 3  # n, end-effector coordinates y0, y1, y2
+W_SENSORS = 11  # w, light-lace channels
+G_MM_S2 = 9810.0  # gravity [mm/s^2]; it acts along -y2
+
+# --- Mesh mechanics (docs/plant.md, "Mesh") ----------------------------------------
+M_EE_KG = 0.08  # effective moving mass of the mesh at the end effector [kg]
+K_MESH_N_MM = np.array([0.05, 0.05, 0.05])  # small-strain stiffness per axis [N/mm]
+X_HARDEN_MM = 35.0  # displacement at which the mesh stiffness has doubled [mm]
+C_MESH_N_S_MM = np.array([2.0e-3, 2.0e-3, 2.0e-3])  # linear damping per axis [N s/mm]
+V_DAMP_MM_S = 200.0  # speed at which the damping has doubled (quadratic drag) [mm/s]
+K_HYST_N_MM = 0.35  # Bouc-Wen hysteretic stiffness [N/mm]
+BW_A, BW_BETA, BW_GAMMA = 1.0, 0.25, 0.10  # Bouc-Wen shape (n = 1); z saturates at A/(beta+gamma) mm
+K_CREEP_N_MM = np.array([0.03, 0.025])  # Maxwell-branch stiffnesses [N/mm]
+TAU_CREEP_S = np.array([2.0, 15.0])  # Maxwell-branch relaxation times [s]
+
+# --- Tendons (docs/plant.md, "Tendons") -------------------------------------------
+# Pulley anchors relative to the end effector's unloaded rest point [mm]: above and in
+# front of the mesh, one to each side, so the two tendons span y0, y1 and y2.
+ANCHOR_MM = np.array([[100.0, 45.0, 90.0], [100.0, -45.0, 90.0]])  # (m, 3)
+ANCHOR_LEN_MM = np.sqrt(np.sum(ANCHOR_MM**2, axis=1))  # (m,)
+K_TENDON_N_MM = 0.60  # tendon plus local mesh compliance, in tension only [N/mm]
+R_SPOOL_MM = 25.0  # servo horn / spool radius [mm]
+THETA_SLACK_RAD = np.deg2rad([-85.0, -70.0])  # servo angle at which a tendon just tightens
+
+# --- Servos (docs/plant.md, "Servos"): Dynamixel RX-64 ------------------------------
+RX64_RAD_PER_TICK = np.deg2rad(300.0) / 1024  # goal-position resolution [rad]
+
+# --- Light-lace sensors (docs/plant.md, "Sensors") ---------------------------------
+ADC_FULL_SCALE = 4095.0  # 12-bit photodiode reading
+X_REF_MM = 20.0  # displacement that counts as unit strain
+T_REF_N = 2.0  # tension that counts as unit strain
+SENSOR_GAIN = 2.5  # logistic slope: how early a channel saturates
+SENSOR_BASE, SENSOR_SPAN = 0.15, 0.70  # coupled light, as fractions of ADC full scale
+# The fibres are woven evenly around the mesh (azimuth 2 pi j / 11), alternately up and
+# down (elevation +/-35 deg); each feels the strain along its own direction.
+_PHI = 2.0 * np.pi * np.arange(W_SENSORS) / W_SENSORS
+_PSI = np.deg2rad(35.0) * (-1.0) ** np.arange(W_SENSORS)
+FIBRE_DIR = np.stack(
+    [np.cos(_PSI) * np.cos(_PHI), np.cos(_PSI) * np.sin(_PHI), np.sin(_PSI)], axis=1
+)  # (w, 3)
+# Channels whose fibres run along tendon j's path feel its tension.
+FIBRE_TENSION = 0.8 * np.stack([np.maximum(0.0, np.cos(_PHI)), np.maximum(0.0, np.sin(_PHI))], 1)
+FIBRE_TWIST = 0.5 * np.cos(2.0 * _PHI)  # (w,) twisting (y0*y1 shear) sensitivity
+FIBRE_HYST = 0.3  # share of the hysteretic internal strain z the fibres see
+TAU_DRIFT_S = 120.0  # sensor drift correlation time [s]
+EM_CHANNELS = (7, 8, 9, 10)  # the channels nearest the end effector's magnets
+EM_FREQ_HZ = (7.3, 23.0)  # interference tones as sampled at 120 Hz
+# Calibration poses of the rig: the servos visit every corner and the middle of the
+# range; each channel's maximum over them becomes its normalising constant.
+CALIBRATION_POSES_DEG = (
+    (-100.0, -100.0), (50.0, -100.0), (50.0, 50.0), (-100.0, 50.0),
+    (-25.0, -25.0), (50.0, -25.0), (-25.0, 50.0), (-70.0, -50.0),
+)
+CALIBRATION_HOLD_S = 0.4
+
+
+@dataclass
+class PlantParams:
+    """Parameters a user may change, at any time (each step reads them afresh)."""
+
+    load_g: float = 0.0  # mass hung at the end effector [g]; the paper's disturbance is 137 g
+    stiffness_scale: float = 1.0  # multiplies mesh stiffness (ageing, temperature)
+    hysteresis_scale: float = 1.0  # multiplies the Bouc-Wen hysteretic force
+    creep_scale: float = 1.0  # multiplies the Maxwell creep branches
+    sensor_noise: float = 0.01  # white noise std, fraction of ADC full scale
+    sensor_drift: float = 0.01  # stationary std of the slow drift, fraction of full scale
+    em_disturbance: float = 0.0  # EM interference amplitude, fraction of full scale
+    mocap_noise_mm: float = 0.1  # motion-capture noise std per axis [mm]
+    u_min_rad: np.ndarray = field(default_factory=lambda: np.deg2rad([-100.0, -100.0]))
+    u_max_rad: np.ndarray = field(default_factory=lambda: np.deg2rad([50.0, 50.0]))
+    u_start_rad: np.ndarray = field(default_factory=lambda: np.deg2rad([-70.0, -50.0]))
+    servo_speed_rad_s: float = 6.7  # RX-64 no-load speed, 64 rpm at 18 V
+    servo_lag_s: float = 0.02  # servo position loop time constant [s]
+    substeps: int = 10  # integration sub-steps per 1/120 s sample
+
+
+@dataclass
+class Observation:
+    """What the rig reports at one sample: the controller may use ``sensors`` only."""
+
+    sensors: np.ndarray  # (11,) or (B, 11) light lace, normalised to [0, 1]
+    position_mm: np.ndarray  # (3,) or (B, 3) motion capture, evaluation only
+    servo_rad: np.ndarray  # (2,) or (B, 2) present servo position
+
+
+@dataclass
+class MeshState:
+    """Mechanical state of B plants (docs/plant.md, "State")."""
+
+    theta: np.ndarray  # (B, 2) servo angles [rad]
+    x: np.ndarray  # (B, 3) end-effector displacement from the unloaded rest point [mm]
+    v: np.ndarray  # (B, 3) velocity [mm/s]
+    z: np.ndarray  # (B, 3) Bouc-Wen hysteretic displacement [mm]
+    q: np.ndarray  # (B, 2, 3) creep-branch forces [N]
+
+    @classmethod
+    def at_rest(cls, theta):
+        b = theta.shape[0]
+        zeros = np.zeros((b, 3))
+        return cls(theta.copy(), zeros.copy(), zeros.copy(), zeros.copy(), np.zeros((b, 2, 3)))
+
+
+class SoftActuator:
+    """The twin: ``reset()`` then ``step(u_rad)`` once per 1/120 s sample.
+
+    ``u_rad`` is (2,) for one plant or (B, 2) for ``batch=B`` independent plants, which
+    share ``params`` and draw their own noise from one generator seeded with ``seed``.
+    """
+
+    def __init__(self, params: PlantParams | None = None, seed: int = 0, batch: int | None = None):
+        self.params = params if params is not None else PlantParams()
+        self.batch = batch
+        self.seed = seed
+        self._b = 1 if batch is None else int(batch)
+        self.calibration_max = self._calibrate()  # (B, 11) raw ADC counts
+        self.reset()
+
+    # ------------------------------------------------------------------ public API
+    def reset(self) -> Observation:
+        """Back to the start pose at rest, with fresh noise from ``seed``; returns y_0, l_0."""
+        p = self.params
+        self.rng = np.random.default_rng(self.seed)
+        self.t_s = 0.0
+        self.state = MeshState.at_rest(np.tile(np.asarray(p.u_start_rad, float), (self._b, 1)))
+        self.drift = p.sensor_drift * self.rng.standard_normal((self._b, W_SENSORS))
+        self._em_phase = 2.0 * np.pi * self.rng.random((self._b, len(EM_FREQ_HZ)))
+        self._settle(self.state, self.state.theta, 2.0)  # tendons pre-tensioned at the start pose
+        return self._observe()
+
+    def step(self, u_rad) -> Observation:
+        """Apply goal positions u_rad for one sample (1/120 s); return the next observation."""
+        u = np.asarray(u_rad, dtype=float)
+        expected = (2,) if self.batch is None else (self._b, 2)
+        if u.shape != expected:
+            raise ValueError(f"u_rad has shape {u.shape}, expected {expected}")
+        self._advance(self.state, self._servo_goal(u.reshape(self._b, 2)), DT_S)
+        self.drift += self._drift_increment()
+        self.t_s += DT_S
+        return self._observe()
+
+    def static_position_mm(self, u_rad, settle_s: float = 3.0) -> np.ndarray:
+        """Settled, noise-free positions (K, 3) for held commands u_rad (K, 2); no state changes."""
+        goal = self._servo_goal(np.asarray(u_rad, float).reshape(-1, 2))
+        state = MeshState.at_rest(goal)
+        self._settle(state, goal, settle_s)
+        return state.x
+
+    # ------------------------------------------------------------------ mechanics
+    def _servo_goal(self, u):
+        """The servo clips the goal to its limits and rounds it to its 1024 ticks."""
+        p = self.params
+        u = np.clip(u, p.u_min_rad, p.u_max_rad)
+        return np.round(u / RX64_RAD_PER_TICK) * RX64_RAD_PER_TICK
+
+    def _advance(self, s: MeshState, goal, duration_s):
+        """Integrate servos and mesh over duration_s with semi-implicit Euler sub-steps."""
+        p = self.params
+        n_sub = max(1, int(round(p.substeps * duration_s / DT_S)))
+        h = duration_s / n_sub
+        mass_kg = M_EE_KG + p.load_g / 1000.0
+        k_mesh = K_MESH_N_MM * p.stiffness_scale
+        k_hyst = K_HYST_N_MM * p.hysteresis_scale
+        k_creep = (K_CREEP_N_MM * p.creep_scale)[None, :, None]  # (1, 2, 1)
+        gravity_n = np.array([0.0, 0.0, -p.load_g / 1000.0 * G_MM_S2 / 1000.0])
+        for _ in range(n_sub):
+            rate = np.clip((goal - s.theta) / p.servo_lag_s, -p.servo_speed_rad_s,
+                           p.servo_speed_rad_s)
+            s.theta = s.theta + h * rate
+            tension, unit = tendon_tension(s.theta, s.x)
+            hardening = 1.0 + np.sum(s.x * s.x, axis=1, keepdims=True) / X_HARDEN_MM**2
+            force = (np.sum(tension[:, :, None] * unit, axis=1)  # tendons
+                     - k_mesh * hardening * s.x  # hardening elastic mesh
+                     - C_MESH_N_S_MM * (1.0 + np.abs(s.v) / V_DAMP_MM_S) * s.v
+                     - k_hyst * s.z  # Bouc-Wen
+                     - np.sum(s.q, axis=1)  # creep
+                     + gravity_n)
+            s.v = s.v + h * 1000.0 * force / mass_kg  # N/kg = m/s^2 -> mm/s^2
+            s.x = s.x + h * s.v
+            s.z = s.z + h * s.v * (BW_A - (BW_BETA * np.sign(s.v * s.z) + BW_GAMMA) * np.abs(s.z))
+            s.q = s.q + h * (k_creep * s.v[:, None, :] - s.q / TAU_CREEP_S[None, :, None])
+
+    def _settle(self, s: MeshState, goal, duration_s):
+        self._advance(s, goal, duration_s)
+        s.v[:] = 0.0
+
+    # ------------------------------------------------------------------ sensing
+    def _raw_sensors(self, s: MeshState):
+        """Noise-free light-lace readings (B, w) in ADC counts, a logistic of local strain."""
+        tension, _ = tendon_tension(s.theta, s.x)
+        x, z = s.x, s.z
+        xn = x / X_REF_MM
+        strain = (np.dot(xn + FIBRE_HYST * z / X_REF_MM, FIBRE_DIR.T)
+                  + np.dot(tension / T_REF_N, FIBRE_TENSION.T)
+                  + FIBRE_TWIST * (xn[:, 0:1] * xn[:, 1:2]))  # (B, w)
+        light = SENSOR_BASE + SENSOR_SPAN / (1.0 + np.exp(-SENSOR_GAIN * strain))
+        return ADC_FULL_SCALE * light
+
+    def _em_interference(self, t_s):
+        """Counts added to the EM_CHANNELS by the magnets (B, w); zero when disabled."""
+        out = np.zeros((self._b, W_SENSORS))
+        amp = self.params.em_disturbance * ADC_FULL_SCALE
+        if amp == 0.0:
+            return out
+        tones = np.sin(2.0 * np.pi * np.array(EM_FREQ_HZ) * t_s + self._em_phase)  # (B, 2)
+        out[:, list(EM_CHANNELS)] = amp * (1.0 + 0.6 * tones[:, :1] + 0.4 * tones[:, 1:2])
+        return out
+
+    def _read_adc(self, t_s):
+        p = self.params
+        raw = self._raw_sensors(self.state)
+        raw = raw + ADC_FULL_SCALE * (self.drift + p.sensor_noise * self.rng.standard_normal(raw.shape))
+        raw = raw + self._em_interference(t_s)
+        return np.clip(np.round(raw), 0.0, ADC_FULL_SCALE)  # 12-bit quantisation
+
+    def _drift_increment(self):
+        """Ornstein-Uhlenbeck step: slow, stationary drift of std sensor_drift."""
+        a = DT_S / TAU_DRIFT_S
+        noise = self.rng.standard_normal(self.drift.shape)
+        return -a * self.drift + self.params.sensor_drift * np.sqrt(2.0 * a) * noise
+
+    def _calibrate(self):
+        """The rig's calibration: visit CALIBRATION_POSES_DEG, keep each channel's maximum."""
+        b = self._b
+        self.rng = np.random.default_rng(self.seed)
+        self.state = MeshState.at_rest(np.tile(np.asarray(self.params.u_start_rad, float), (b, 1)))
+        self.drift = np.zeros((b, W_SENSORS))
+        self._em_phase = np.zeros((b, len(EM_FREQ_HZ)))
+        best = np.zeros((b, W_SENSORS))
+        for pose in CALIBRATION_POSES_DEG:
+            goal = self._servo_goal(np.tile(np.deg2rad(pose), (b, 1)))
+            self._advance(self.state, goal, CALIBRATION_HOLD_S)
+            best = np.maximum(best, self._read_adc(0.0))
+        return np.maximum(best, 1.0)
+
+    def _observe(self) -> Observation:
+        sensors = np.minimum(self._read_adc(self.t_s) / self.calibration_max, 1.0)
+        x = self.state.x
+        position = x + self.params.mocap_noise_mm * self.rng.standard_normal(x.shape)
+        servo = self.state.theta.copy()
+        if self.batch is None:
+            return Observation(sensors[0], position[0], servo[0])
+        return Observation(sensors, position, servo)
+
+
+def tendon_tension(theta, x):
+    """Tendon tensions T (B, m) [N] and unit vectors toward the anchors (B, m, 3).
+
+    A tendon's free length shortens by R_SPOOL_MM per radian the servo winds past
+    THETA_SLACK_RAD; it pulls with K_TENDON_N_MM per mm of stretch and never pushes.
+    """
+    d = ANCHOR_MM[None, :, :] - x[:, None, :]  # (B, m, 3)
+    length = np.sqrt(np.sum(d * d, axis=2))  # (B, m)
+    free_len = ANCHOR_LEN_MM - R_SPOOL_MM * (theta - THETA_SLACK_RAD)  # (B, m)
+    tension = K_TENDON_N_MM * np.maximum(0.0, length - free_len)  # slack: no push
+    return tension, d / length[:, :, None]
