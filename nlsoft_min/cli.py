@@ -1,0 +1,257 @@
+"""The ``nlsoft-min`` command line: collect, train, train-all, evaluate, demo.
+
+Bad input (a missing or malformed file, an unknown model name, a bad value) ends with
+one line on stderr naming the file or value and the problem, and exit status 2;
+nothing already on disk is overwritten, since every file is written atomically and
+only after its inputs were read and checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from nlsoft_min import data
+from nlsoft_min.errors import InputError
+from nlsoft_min.model import ARCHITECTURES, FLASH_LIMIT_BYTES, describe, load_model, save_model
+from nlsoft_min.train import TrainConfig, evaluate, train
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"  # the shipped weights
+SHIPPED_DATA = {"repeats": 40, "seed": 1}  # `nlsoft-min train-all` collects this data set
+DEMO_DATA = {"repeats": 2, "seed": 2026}  # a fresh twin run, unseen in training
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, no usage dump
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(2)
+
+
+def _log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _write_text(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` ("-" is stdout) through a temporary file."""
+    if path == "-":
+        sys.stdout.write(text)
+        return
+    target = Path(path)
+    if target.parent and not target.parent.exists():
+        raise InputError(f"{path}: folder {target.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, target)
+
+
+def _write_json(path: str | None, doc) -> None:
+    if path:
+        _write_text(path, json.dumps(doc, indent=2) + "\n")
+
+
+def _check_out(path: str, suffixes) -> None:
+    if Path(path).suffix.lower() not in suffixes:
+        raise InputError(f"{path}: output must end in {' or '.join(suffixes)}")
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        raise InputError(f"{path}: folder {parent} does not exist")
+
+
+def _positive(name, value):
+    if value < 1:
+        raise InputError(f"{name} {value}: must be at least 1")
+
+
+# ------------------------------------------------------------------------ commands
+def cmd_collect(args) -> int:
+    _positive("--repeats", args.repeats)
+    _check_out(args.out, (".csv", ".npz"))
+    t0 = time.time()
+    dataset = data.collect(args.repeats, args.seed, log=_log)
+    data.save(dataset, args.out)
+    _log(f"collect: wrote {len(dataset)} samples ({len(dataset) * data.DT_S / 60:.1f} min "
+         f"of twin time) to {args.out} in {time.time() - t0:.1f} s")
+    return 0
+
+
+def _train_config(args) -> TrainConfig:
+    for name in ("epochs", "rollout_epochs", "folds"):
+        _positive("--" + name.replace("_", "-"), getattr(args, name))
+    if args.rollout_steps < 0:
+        raise InputError(f"--rollout-steps {args.rollout_steps}: must be 0 (off) or more")
+    return TrainConfig(epochs=args.epochs, rollout_steps=args.rollout_steps,
+                       rollout_epochs=args.rollout_epochs, seed=args.seed)
+
+
+def _train_one(name, dataset, args, provenance, out) -> dict:
+    t0 = time.time()
+    model, report = train(name, dataset, args.folds, _train_config(args), log=_log)
+    report["train_seconds"] = round(time.time() - t0, 1)
+    model.provenance = {**provenance, "folds": args.folds, "l2_mm": report["l2_mm"],
+                        "rollout_l2_mm": report["rollout_l2_mm"], "config": report["config"]}
+    save_model(model, out)
+    _log(f"{describe(model)}: 10-fold L2 {report['l2_mm']['mean']:.3f} +/- "
+         f"{report['l2_mm']['std']:.3f} mm; wrote {out} ({report['train_seconds']} s)")
+    return report
+
+
+def cmd_train(args) -> int:
+    if args.model not in ARCHITECTURES:
+        raise InputError(f"--model {args.model!r}: unknown model, choose one of "
+                         f"{', '.join(ARCHITECTURES)}")
+    _check_out(args.out, (".json",))
+    _train_config(args)
+    dataset = data.load(args.data)
+    provenance = {"data": {"file": str(args.data), "samples": len(dataset)}}
+    report = _train_one(args.model, dataset, args, provenance, args.out)
+    _write_json(args.json, report)
+    return 0
+
+
+def cmd_train_all(args) -> int:
+    out_dir = Path(args.out_dir)
+    if not out_dir.is_dir():
+        raise InputError(f"--out-dir {out_dir}: folder does not exist")
+    _train_config(args)
+    _positive("--repeats", args.repeats)
+    dataset = data.collect(args.repeats, args.data_seed, log=_log)
+    provenance = {"data": {"source": "twin", "repeats": args.repeats, "seed": args.data_seed,
+                           "samples": len(dataset),
+                           "command": f"nlsoft-min collect --repeats {args.repeats} "
+                                      f"--seed {args.data_seed}"}}
+    reports = {name: _train_one(name, dataset, args, provenance, out_dir / f"{name}.json")
+               for name in ARCHITECTURES}
+    _write_json(args.json, reports)
+    print(results_table(reports))
+    return 0
+
+
+def results_table(reports) -> str:
+    """Markdown table of train reports, for docs/results.md."""
+    lines = ["| model | n_d | d_d | params | float32 bytes | 10-fold L2 [mm] | "
+             "10-step rollout L2 [mm] | train time [s] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, r in reports.items():
+        lines.append(f"| {name} | {r['n_d']} | {r['d_d']} | {r['n_params']} | "
+                     f"{r['flash_bytes']} | {r['l2_mm']['mean']:.3f} +/- {r['l2_mm']['std']:.3f}"
+                     f" | {r['rollout_l2_mm']['mean']:.3f} +/- {r['rollout_l2_mm']['std']:.3f}"
+                     f" | {r.get('train_seconds', '')} |")
+    return "\n".join(lines)
+
+
+def _evaluate_models(paths, dataset) -> dict:
+    models = [(Path(p), load_model(p)) for p in paths]  # validate every file first
+    results = {}
+    for path, model in models:
+        res = evaluate(model, dataset)
+        res.update({"weights": str(path), "n_params": model.n_params,
+                    "flash_bytes": model.flash_bytes,
+                    "fits_flash": model.flash_bytes <= FLASH_LIMIT_BYTES})
+        results[model.architecture] = res
+    return results
+
+
+def _print_evaluation(results, title) -> None:
+    print(title)
+    print(f"{'model':6} {'params':>6} {'bytes':>6} {'L2 one-step [mm]':>17} "
+          f"{'L2 10-step rollout [mm]':>24}")
+    for name, r in results.items():
+        print(f"{name:6} {r['n_params']:6d} {r['flash_bytes']:6d} {r['l2_mm']:17.3f} "
+              f"{r.get('rollout_l2_mm', float('nan')):24.3f}")
+
+
+def cmd_evaluate(args) -> int:
+    if args.data:
+        dataset = data.load(args.data)
+        title = f"{args.data}: {len(dataset)} samples"
+    else:
+        _positive("--repeats", args.repeats)
+        dataset = data.collect(args.repeats, args.seed, log=_log)
+        title = f"fresh twin data: {args.repeats} repeats, seed {args.seed}"
+    results = _evaluate_models(args.weights, dataset)
+    _print_evaluation(results, title)
+    _write_json(args.json, results)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    paths = [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
+    for p in paths:
+        if not p.exists():
+            raise InputError(f"{p}: shipped weights missing (run `nlsoft-min train-all`)")
+    _log(f"demo: collecting a fresh twin run ({DEMO_DATA['repeats']} repeats, "
+         f"seed {DEMO_DATA['seed']}) ...")
+    dataset = data.collect(DEMO_DATA["repeats"], DEMO_DATA["seed"], log=_log)
+    results = _evaluate_models(paths, dataset)
+    _print_evaluation(results, f"shipped models on {len(dataset)} fresh twin samples "
+                               f"({len(dataset) * data.DT_S:.0f} s at 120 Hz)")
+    print("(the controller, Step 3 of the paper, is not built yet: this demo evaluates the "
+          "learned models only)")
+    _write_json(args.json, results)
+    return 0
+
+
+# ------------------------------------------------------------------------ parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nlsoft-min", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("collect", help="run the three-stage excitation on the twin and log it")
+    p.add_argument("--repeats", type=int, default=SHIPPED_DATA["repeats"])
+    p.add_argument("--seed", type=int, default=SHIPPED_DATA["seed"])
+    p.add_argument("--out", required=True, help="FILE.csv or FILE.npz")
+    p.set_defaults(func=cmd_collect)
+
+    def train_options(q):
+        q.add_argument("--folds", type=int, default=10)
+        q.add_argument("--epochs", type=int, default=TrainConfig.epochs)
+        q.add_argument("--rollout-steps", type=int, default=TrainConfig.rollout_steps,
+                       help="K of the rollout fine-tuning (0: teacher forcing only)")
+        q.add_argument("--rollout-epochs", type=int, default=TrainConfig.rollout_epochs)
+        q.add_argument("--seed", type=int, default=0, help="initialisation and shuffling seed")
+        q.add_argument("--json", help="write the report as JSON here ('-': stdout)")
+
+    p = sub.add_parser("train", help="train one model on a CSV/NPZ log (10-fold report)")
+    p.add_argument("--model", required=True, help="fc, gru or lstm")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="weights file to write (.json)")
+    train_options(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("train-all", help="collect the shipped data set and train fc, gru, lstm")
+    p.add_argument("--repeats", type=int, default=SHIPPED_DATA["repeats"])
+    p.add_argument("--data-seed", type=int, default=SHIPPED_DATA["seed"])
+    p.add_argument("--out-dir", default=str(WEIGHTS_DIR))
+    train_options(p)
+    p.set_defaults(func=cmd_train_all)
+
+    p = sub.add_parser("evaluate", help="L2 errors of weights files on a log or fresh twin data")
+    p.add_argument("--weights", nargs="+", required=True)
+    p.add_argument("--data", help="CSV/NPZ log (default: collect fresh twin data)")
+    p.add_argument("--repeats", type=int, default=DEMO_DATA["repeats"])
+    p.add_argument("--seed", type=int, default=DEMO_DATA["seed"])
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("demo", help="the main job: evaluate the shipped models on the twin")
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as e:
+        sys.stderr.write(f"nlsoft-min: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("nlsoft-min: interrupted\n")
+        return 130

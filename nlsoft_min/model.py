@@ -1,0 +1,368 @@
+"""The recursive child model h and its weights file (paper, "Step 2: Learning the model").
+
+h maps one input vector x = [tau (n_d*m), alpha (d_d*n), l (w)] to the next position
+y_hat (n,). The controller calls it N times per prediction, feeding its own outputs back
+into alpha (Fig. pipeline (C)). Three substructures, as in the paper:
+
+    fc   = [Dense(8, relu), Dense(3, tanh)]                n_d = d_d = 3, p = 26
+    gru  = [GRU(5), Dense(5, relu), Dense(3, linear)]      n_d = d_d = 2, p = 21
+    lstm = [LSTM(5), Dense(5, tanh), Dense(3, tanh)]       n_d = 2, d_d = 1, p = 18
+
+(The paper's text says Dense(5) for fc; its 243-parameter count and the authors'
+released model use 8 units, FACTS.md.) n_d, d_d are chosen so every model fits in
+2.3 kB as float32: 243, 468 and 548 parameters, 972, 1872 and 2192 bytes. GRU and
+LSTM see one time step per call; memory comes from the recursion through alpha.
+Carrying their hidden state from call to call is an option (``carry_state``), off by
+default.
+
+Normalisation is part of the model: x_n = (x - x_offset) / x_scale in, and
+y_hat = y_offset + y_scale * h_n(x_n) out, so ``predict`` takes raw inputs (u in rad,
+positions in mm, sensors as logged) and returns millimetres.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from nlsoft_min.errors import InputError
+from nlsoft_min.layers import make_layer, n_params
+
+M_INPUTS, N_OUTPUTS, W_SENSORS = 2, 3, 11  # m, n, w of the paper
+FORMAT = "nlsoft-min-weights"
+FORMAT_VERSION = 1
+FLASH_LIMIT_BYTES = 2300  # the design limit: the paper's largest model is 2.22 kB
+
+# Each layer spec: (kind, units, activation); activation is None for recurrent layers.
+ARCHITECTURES = {
+    "fc": {"n_d": 3, "d_d": 3, "layers": [("dense", 8, "relu"), ("dense", 3, "tanh")]},
+    "gru": {"n_d": 2, "d_d": 2,
+            "layers": [("gru", 5, None), ("dense", 5, "relu"), ("dense", 3, "linear")]},
+    "lstm": {"n_d": 2, "d_d": 1,
+             "layers": [("lstm", 5, None), ("dense", 5, "tanh"), ("dense", 3, "tanh")]},
+}
+GATE_ORDER = {"gru": "r,z,n", "lstm": "i,f,g,o"}  # PyTorch's, recorded in the file
+PARAM_SHAPES = {  # shapes of each layer's arrays, from (n_in, units)
+    "dense": lambda i, u: {"weight": (u, i), "bias": (u,)},
+    "gru": lambda i, u: {"weight_ih": (3 * u, i), "weight_hh": (3 * u, u),
+                         "bias_ih": (3 * u,), "bias_hh": (3 * u,)},
+    "lstm": lambda i, u: {"weight_ih": (4 * u, i), "weight_hh": (4 * u, u),
+                          "bias_ih": (4 * u,), "bias_hh": (4 * u,)},
+}
+
+
+def input_size(n_d: int, d_d: int) -> int:
+    """p = n_d*m + d_d*n + w, the length of the flattened model input."""
+    return n_d * M_INPUTS + d_d * N_OUTPUTS + W_SENSORS
+
+
+class RecursiveModel:
+    """The child model h with its normalisation; see the module docstring."""
+
+    def __init__(self, architecture: str, n_d: int | None = None, d_d: int | None = None,
+                 seed: int = 0, dtype=np.float64, carry_state: bool = False):
+        if architecture not in ARCHITECTURES:
+            raise InputError(f"unknown model {architecture!r}: choose one of "
+                             f"{', '.join(ARCHITECTURES)}")
+        spec = ARCHITECTURES[architecture]
+        self.architecture = architecture
+        self.n_d = spec["n_d"] if n_d is None else int(n_d)
+        self.d_d = spec["d_d"] if d_d is None else int(d_d)
+        self.p = input_size(self.n_d, self.d_d)
+        self.dtype = dtype
+        self.carry_state = carry_state
+        rng = np.random.default_rng(seed)
+        self.layers = []
+        n_in = self.p
+        for kind, units, activation in spec["layers"]:
+            if kind == "dense":
+                layer = make_layer(kind, n_in=n_in, n_out=units, activation=activation,
+                                   rng=rng, dtype=dtype)
+            else:
+                layer = make_layer(kind, n_in=n_in, n_hidden=units, rng=rng, dtype=dtype)
+            self.layers.append(layer)
+            n_in = units
+        self.x_offset = np.zeros(self.p, dtype)  # (p,)
+        self.x_scale = np.ones(self.p, dtype)  # (p,)
+        self.y_offset = np.zeros(N_OUTPUTS, dtype)  # (n,) [mm]
+        self.y_scale = np.ones(N_OUTPUTS, dtype)  # (n,) [mm]
+        self.provenance: dict = {}
+
+    # ---------------------------------------------------------------- sizes
+    @property
+    def n_params(self) -> int:
+        """Weights and biases of all layers (normalisation constants not counted)."""
+        return sum(n_params(layer) for layer in self.layers)
+
+    @property
+    def flash_bytes(self) -> int:
+        """Bytes of the parameters stored as float32."""
+        return 4 * self.n_params
+
+    # ---------------------------------------------------------------- forward / backward
+    def initial_state(self, batch: int):
+        """Zero hidden states, one entry per layer (None for Dense)."""
+        states = []
+        for layer in self.layers:
+            if layer.kind == "gru":
+                states.append(np.zeros((batch, layer.n_hidden), self.dtype))
+            elif layer.kind == "lstm":
+                zeros = np.zeros((batch, layer.n_hidden), self.dtype)
+                states.append((zeros, zeros.copy()))
+            else:
+                states.append(None)
+        return states
+
+    def forward_normalised(self, x_n, states=None):
+        """h_n on normalised inputs x_n (B, p) -> (out (B, n), new states, caches)."""
+        if states is None:
+            states = [None] * len(self.layers)
+        a, new_states, caches = x_n, [], []
+        for layer, state in zip(self.layers, states):
+            a, new_state, cache = layer.forward(a, state)
+            new_states.append(new_state)
+            caches.append(cache)
+        return a, new_states, caches
+
+    def backward_normalised(self, d_out, caches, d_states=None):
+        """Back through the layers: d_out (B, n) -> (dx_n (B, p), d_states_prev, grads)."""
+        if d_states is None:
+            d_states = [None] * len(self.layers)
+        grads, d_prev = [None] * len(self.layers), [None] * len(self.layers)
+        d = d_out
+        for i in range(len(self.layers) - 1, -1, -1):
+            d, d_prev[i], grads[i] = self.layers[i].backward(d, d_states[i], caches[i])
+        return d, d_prev, grads
+
+    def normalise(self, x):
+        """Raw inputs (B, p) -> x_n (B, p)."""
+        return (np.asarray(x, self.dtype) - self.x_offset) / self.x_scale
+
+    def step(self, x, states=None):
+        """One call of h on raw inputs x (B, p) -> (y_hat (B, n) [mm], new states).
+
+        The states come back so a caller with ``carry_state`` can pass them to the next
+        call; without it every call starts from zero states (the default, as the
+        authors' models did).
+        """
+        if not self.carry_state:
+            states = None
+        out, new_states, _ = self.forward_normalised(self.normalise(x), states)
+        return self.y_offset + self.y_scale * out, new_states
+
+    def predict(self, x) -> np.ndarray:
+        """Positions y_hat (B, n) [mm] for a batch of raw input vectors x (B, p)."""
+        return self.step(np.atleast_2d(x))[0]
+
+    # ---------------------------------------------------------------- parameters
+    def param_arrays(self):
+        """(layer index, name, array) for every trainable array, in file order."""
+        return [(i, name, arr) for i, layer in enumerate(self.layers)
+                for name, arr in layer.params.items()]
+
+    def set_normalisation(self, x_offset, x_scale, y_offset, y_scale):
+        self.x_offset = np.asarray(x_offset, self.dtype).copy()
+        self.x_scale = np.asarray(x_scale, self.dtype).copy()
+        self.y_offset = np.asarray(y_offset, self.dtype).copy()
+        self.y_scale = np.asarray(y_scale, self.dtype).copy()
+
+    def astype(self, dtype) -> RecursiveModel:
+        """A copy computing in ``dtype`` (float32 is what the ESP32 runs)."""
+        other = model_from_dict(model_to_dict(self), "<memory>", dtype=dtype)
+        other.carry_state = self.carry_state
+        return other
+
+
+# -------------------------------------------------------------------- weights file
+def model_to_dict(model: RecursiveModel) -> dict:
+    """The weights file's content; plain lists so MicroPython's json reads it."""
+    layers = []
+    for layer, (kind, units, activation) in zip(model.layers,
+                                                ARCHITECTURES[model.architecture]["layers"]):
+        entry = {"kind": kind, "n_in": layer.n_in, "units": units}
+        if activation is not None:
+            entry["activation"] = activation
+        if kind in GATE_ORDER:
+            entry["gate_order"] = GATE_ORDER[kind]
+        entry["params"] = {k: v.tolist() for k, v in layer.params.items()}
+        layers.append(entry)
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "architecture": model.architecture,
+        "m": M_INPUTS, "n": N_OUTPUTS, "w": W_SENSORS,
+        "n_d": model.n_d, "d_d": model.d_d, "p": model.p,
+        "carry_state": model.carry_state,
+        "input_layout": "tau (u_t, u_t-1, ...), alpha (y_t, y_t-1, ...), l_t; newest first",
+        "normalisation": {
+            "x_offset": model.x_offset.tolist(), "x_scale": model.x_scale.tolist(),
+            "y_offset_mm": model.y_offset.tolist(), "y_scale_mm": model.y_scale.tolist(),
+        },
+        "layers": layers,
+        "n_params": model.n_params,
+        "flash_bytes": model.flash_bytes,
+        "provenance": model.provenance,
+    }
+
+
+def save_model(model: RecursiveModel, path) -> None:
+    """Write the weights file atomically (temporary file, then rename)."""
+    path = Path(path)
+    text = json.dumps(model_to_dict(model), indent=1, allow_nan=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_model(path, dtype=np.float64) -> RecursiveModel:
+    """Read and validate a weights file; any problem raises InputError naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise InputError(f"{path}: cannot read weights file ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a weights file (not text)") from None
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
+    except ValueError as e:
+        raise InputError(f"{path}: not valid JSON ({e})") from None
+    return model_from_dict(doc, path, dtype)
+
+
+def _reject_constant(name):
+    raise ValueError(f"{name} is not allowed in a weights file")
+
+
+def _need(doc, key, kind, where):
+    if not isinstance(doc, dict) or key not in doc:
+        raise InputError(f"{where}: missing key '{key}'")
+    value = doc[key]
+    if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise InputError(f"{where}: '{key}' must be an integer, got {value!r}")
+    if kind is not int and not isinstance(value, kind):
+        raise InputError(f"{where}: '{key}' must be {kind.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _array(value, shape, where, dtype):
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: not an array of numbers of shape {shape}") from None
+    if arr.shape != tuple(shape):
+        raise InputError(f"{where}: shape {arr.shape}, expected {tuple(shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{where}: contains NaN or Inf")
+    return arr.astype(dtype)
+
+
+def model_from_dict(doc, path, dtype=np.float64) -> RecursiveModel:
+    """Validate a parsed weights file and build the model; errors name ``path``."""
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise InputError(f"{path}: not an nlsoft-min weights file (no \"format\": \"{FORMAT}\")")
+    version = _need(doc, "format_version", int, path)
+    if version != FORMAT_VERSION:
+        raise InputError(f"{path}: format_version {version} is not supported "
+                         f"(this nlsoft-min reads {FORMAT_VERSION})")
+    arch = _need(doc, "architecture", str, path)
+    if arch not in ARCHITECTURES:
+        raise InputError(f"{path}: unknown architecture {arch!r} "
+                         f"(expected one of {', '.join(ARCHITECTURES)})")
+    for key, value in (("m", M_INPUTS), ("n", N_OUTPUTS), ("w", W_SENSORS)):
+        if _need(doc, key, int, path) != value:
+            raise InputError(f"{path}: '{key}' is {doc[key]}, this nlsoft-min needs {value}")
+    n_d, d_d = _need(doc, "n_d", int, path), _need(doc, "d_d", int, path)
+    if n_d < 1 or d_d < 1:
+        raise InputError(f"{path}: n_d and d_d must be >= 1, got {n_d}, {d_d}")
+    p = _need(doc, "p", int, path)
+    if p != input_size(n_d, d_d):
+        raise InputError(f"{path}: p = {p} but n_d*m + d_d*n + w = {input_size(n_d, d_d)}")
+    model = RecursiveModel(arch, n_d, d_d, dtype=dtype,
+                           carry_state=bool(doc.get("carry_state", False)))
+    layers = _need(doc, "layers", list, path)
+    spec = ARCHITECTURES[arch]["layers"]
+    if len(layers) != len(spec):
+        raise InputError(f"{path}: {len(layers)} layers, architecture {arch!r} has {len(spec)}")
+    n_in = p
+    for i, (entry, (kind, units, activation), layer) in enumerate(zip(layers, spec, model.layers)):
+        where = f"{path}: layers[{i}]"
+        if _need(entry, "kind", str, where) != kind:
+            raise InputError(f"{where}: unknown or misplaced layer kind {entry['kind']!r} "
+                             f"(architecture {arch!r} has {kind!r} here)")
+        if _need(entry, "units", int, where) != units or _need(entry, "n_in", int, where) != n_in:
+            raise InputError(f"{where}: shape ({entry['n_in']} in, {entry['units']} units), "
+                             f"expected ({n_in} in, {units} units)")
+        if activation is not None and entry.get("activation") != activation:
+            raise InputError(f"{where}: activation {entry.get('activation')!r}, "
+                             f"expected {activation!r}")
+        if kind in GATE_ORDER and entry.get("gate_order") != GATE_ORDER[kind]:
+            raise InputError(f"{where}: gate_order {entry.get('gate_order')!r}, "
+                             f"expected {GATE_ORDER[kind]!r}")
+        params = _need(entry, "params", dict, where)
+        shapes = PARAM_SHAPES[kind](n_in, units)
+        unexpected = sorted(set(params) - set(shapes))
+        if unexpected:
+            raise InputError(f"{where}: unexpected parameter '{unexpected[0]}'")
+        for name, shape in shapes.items():
+            value = _need(params, name, list, f"{where}.params")
+            layer.params[name] = _array(value, shape, f"{where}.params.{name}", dtype)
+        n_in = units
+    norm = _need(doc, "normalisation", dict, path)
+    arrays = []
+    for key, size in (("x_offset", p), ("x_scale", p), ("y_offset_mm", N_OUTPUTS),
+                      ("y_scale_mm", N_OUTPUTS)):
+        value = _need(norm, key, list, f"{path}: normalisation")
+        arrays.append(_array(value, (size,), f"{path}: normalisation.{key}", dtype))
+    if np.any(arrays[1] <= 0) or np.any(arrays[3] <= 0):
+        raise InputError(f"{path}: normalisation scales must be positive")
+    model.set_normalisation(*arrays)
+    count = _need(doc, "n_params", int, path)
+    if count != model.n_params:
+        raise InputError(f"{path}: n_params says {count}, the arrays hold {model.n_params}")
+    provenance = doc.get("provenance", {})
+    model.provenance = provenance if isinstance(provenance, dict) else {}
+    return model
+
+
+def fit_normalisation(model: RecursiveModel, X, Y) -> None:
+    """Normalisation constants from training windows X (M, p), targets Y (M, n).
+
+    Each signal (u_i, y_a, l_j) gets one offset and scale shared by all its lags, so
+    the network sees past and present on the same footing: inputs map their data range
+    to [-1, 1]; outputs map it to [-0.8, 0.8], inside tanh's range with room to spare.
+    """
+    m, n = M_INPUTS, N_OUTPUTS
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    x_off, x_half = np.zeros(model.p), np.zeros(model.p)
+    groups = [list(range(i, model.n_d * m, m)) for i in range(m)]
+    base = model.n_d * m
+    groups += [list(range(base + a, base + model.d_d * n, n)) for a in range(n)]
+    base += model.d_d * n
+    groups += [[base + j] for j in range(W_SENSORS)]
+    for cols in groups:
+        glo, ghi = lo[cols].min(), hi[cols].max()
+        x_off[cols] = 0.5 * (glo + ghi)
+        x_half[cols] = max(0.5 * (ghi - glo), 1e-6)
+    y_lo, y_hi = Y.min(axis=0), Y.max(axis=0)
+    y_off = 0.5 * (y_lo + y_hi)
+    y_half = np.maximum(0.5 * (y_hi - y_lo), 1e-3) / 0.8
+    model.set_normalisation(x_off, x_half, y_off, y_half)
+
+
+def describe(model: RecursiveModel) -> str:
+    """One line: architecture, n_d, d_d, parameters and bytes."""
+    return (f"{model.architecture}: n_d={model.n_d} d_d={model.d_d} p={model.p} "
+            f"n_params={model.n_params} flash_bytes={model.flash_bytes}")
+

@@ -1,0 +1,164 @@
+"""The child model h: sizes, normalisation, weights file round trip and validation."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nlsoft_min.errors import InputError
+from nlsoft_min.model import (
+    ARCHITECTURES,
+    FLASH_LIMIT_BYTES,
+    RecursiveModel,
+    input_size,
+    load_model,
+    model_to_dict,
+    save_model,
+)
+
+EXPECTED = {"fc": (26, 243), "gru": (21, 468), "lstm": (18, 548)}  # (p, n_params)
+
+
+def _model(arch, seed=3):
+    rng = np.random.default_rng(seed)
+    model = RecursiveModel(arch, seed=seed)
+    model.set_normalisation(rng.normal(size=model.p), rng.uniform(0.5, 2.0, model.p),
+                            rng.normal(size=3), rng.uniform(5.0, 20.0, 3))
+    return model
+
+
+@pytest.mark.parametrize("arch", list(ARCHITECTURES))
+def test_sizes_fit_the_flash_budget(arch):
+    model = RecursiveModel(arch)
+    p, count = EXPECTED[arch]
+    assert model.p == p == input_size(model.n_d, model.d_d)
+    assert model.n_params == count
+    assert model.flash_bytes == 4 * count <= FLASH_LIMIT_BYTES
+
+
+def test_fc_matches_the_authors_released_model():
+    # FACTS.md: Dense(8, relu) -> Dense(3, tanh) on 26 inputs = 243 parameters.
+    model = RecursiveModel("fc")
+    assert [(layer.kind, layer.n_out) for layer in model.layers] == [("dense", 8), ("dense", 3)]
+    assert [layer.activation for layer in model.layers] == ["relu", "tanh"]
+
+
+@pytest.mark.parametrize("arch", list(ARCHITECTURES))
+def test_predict_applies_normalisation(arch):
+    model = _model(arch)
+    x = np.random.default_rng(1).normal(size=(5, model.p))
+    a = (x - model.x_offset) / model.x_scale
+    for layer in model.layers:
+        a = layer.forward(a)[0]
+    expected = model.y_offset + model.y_scale * a
+    y = model.predict(x)
+    assert y.shape == (5, 3)
+    assert np.max(np.abs(y - expected)) < 1e-12
+
+
+@pytest.mark.parametrize("arch", list(ARCHITECTURES))
+def test_round_trip_is_exact_and_float32_close(arch, tmp_path):
+    model = _model(arch)
+    model.provenance = {"note": "test"}
+    path = tmp_path / f"{arch}.json"
+    save_model(model, path)
+    again = load_model(path)
+    x = np.random.default_rng(2).normal(size=(7, model.p))
+    assert np.array_equal(model.predict(x), again.predict(x))
+    assert again.provenance == {"note": "test"}
+    single = load_model(path, dtype=np.float32)
+    assert single.predict(x).dtype == np.float32
+    max_diff = np.max(np.abs(single.predict(x) - model.predict(x)))
+    assert max_diff < 1e-3, f"float32 max_diff {max_diff} mm"
+
+
+def test_weights_file_records_what_a_reader_needs(tmp_path):
+    doc = model_to_dict(_model("gru"))
+    for key in ("format", "format_version", "architecture", "n_d", "d_d", "p",
+                "normalisation", "layers", "n_params", "flash_bytes", "provenance"):
+        assert key in doc
+    assert doc["layers"][0]["gate_order"] == "r,z,n"
+    assert set(doc["layers"][0]["params"]) == {"weight_ih", "weight_hh", "bias_ih", "bias_hh"}
+
+
+def test_carry_state_changes_the_second_call():
+    model = _model("gru")
+    x = np.random.default_rng(4).normal(size=(2, model.p))
+    y1, states = model.step(x)
+    model.carry_state = True
+    y2, _ = model.step(x, states)
+    assert np.max(np.abs(y2 - y1)) > 1e-6
+    model.carry_state = False
+    y3, _ = model.step(x, states)  # the state is ignored when not carried
+    assert np.array_equal(y3, y1)
+
+
+def _edited(tmp_path, edit):
+    doc = model_to_dict(_model("lstm"))
+    edit(doc)
+    path = tmp_path / "edited.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+BAD_EDITS = {
+    "missing key": (lambda d: d.pop("normalisation"), "missing key 'normalisation'"),
+    "wrong shape": (lambda d: d["layers"][1]["params"]["weight"].pop(), "shape"),
+    "unknown layer": (lambda d: d["layers"][0].update(kind="conv"), "unknown or misplaced"),
+    "unknown architecture": (lambda d: d.update(architecture="tcn"), "unknown architecture"),
+    "other format": (lambda d: d.update(format="keras"), "not an nlsoft-min weights file"),
+    "future version": (lambda d: d.update(format_version=9), "format_version 9"),
+    "wrong n_params": (lambda d: d.update(n_params=570), "n_params says 570"),
+    "string in array": (lambda d: d["layers"][2]["params"]["bias"].__setitem__(0, "x"),
+                        "not an array of numbers"),
+    "bad p": (lambda d: d.update(p=30), "p = 30"),
+    "zero scale": (lambda d: d["normalisation"]["x_scale"].__setitem__(0, 0.0),
+                   "scales must be positive"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_EDITS))
+def test_edited_weights_fail_with_a_clear_message(case, tmp_path):
+    edit, fragment = BAD_EDITS[case]
+    path = _edited(tmp_path, edit)
+    with pytest.raises(InputError) as err:
+        load_model(path)
+    message = str(err.value)
+    assert str(path) in message and fragment in message and "\n" not in message, message
+
+
+def test_nan_truncated_missing_and_binary_files_are_rejected(tmp_path):
+    good = tmp_path / "good.json"
+    save_model(_model("fc"), good)
+    text = good.read_text()
+    cases = {
+        "truncated.json": (text[: len(text) // 2], "not valid JSON"),
+        "nan.json": (text.replace("[", "[NaN, ", 1).replace("NaN, ", "", 0), None),
+        "list.json": ("[1, 2, 3]", "not an nlsoft-min weights file"),
+        "csv.json": ("t,u0,u1\n0,1,2\n", "not valid JSON"),
+    }
+    for name, (content, fragment) in cases.items():
+        path = tmp_path / name
+        path.write_text(content)
+        with pytest.raises(InputError) as err:
+            load_model(path)
+        assert str(path) in str(err.value)
+        if fragment:
+            assert fragment in str(err.value), str(err.value)
+    doc = json.loads(text)
+    doc["layers"][0]["params"]["bias"][3] = float("nan")
+    nan_path = tmp_path / "nan2.json"
+    nan_path.write_text(json.dumps(doc))  # Python writes the bare token NaN
+    with pytest.raises(InputError, match="NaN is not allowed"):
+        load_model(nan_path)
+    with pytest.raises(InputError, match="cannot read"):
+        load_model(tmp_path / "absent.json")
+    binary = tmp_path / "binary.json"
+    binary.write_bytes(b"\xff\xfe\x00\x81")
+    with pytest.raises(InputError, match="not"):
+        load_model(binary)
+
+
+def test_unknown_model_name():
+    with pytest.raises(InputError, match="unknown model 'rnn'"):
+        RecursiveModel("rnn")
