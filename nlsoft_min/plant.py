@@ -29,11 +29,12 @@ G_MM_S2 = 9810.0  # gravity [mm/s^2]; it acts along -y2
 # --- Mesh mechanics (docs/plant.md, "Mesh") ----------------------------------------
 M_EE_KG = 0.08  # effective moving mass of the mesh at the end effector [kg]
 K_MESH_N_MM = np.array([0.05, 0.05, 0.05])  # small-strain stiffness per axis [N/mm]
-X_HARDEN_MM = 35.0  # displacement at which the mesh stiffness has doubled [mm]
+X_HARDEN_MM = 35.0  # |x| at which the mesh's secant stiffness has doubled [mm]
 C_MESH_N_S_MM = np.array([2.0e-3, 2.0e-3, 2.0e-3])  # linear damping per axis [N s/mm]
-V_DAMP_MM_S = 200.0  # speed at which the damping has doubled (quadratic drag) [mm/s]
+V_DAMP_MM_S = 200.0  # speed at which the (secant) damping has doubled, quadratic drag [mm/s]
 K_HYST_N_MM = 0.35  # Bouc-Wen hysteretic stiffness [N/mm]
-BW_A, BW_BETA, BW_GAMMA = 1.0, 0.25, 0.10  # Bouc-Wen shape (n = 1); z saturates at A/(beta+gamma) mm
+# Bouc-Wen shape (n = 1) [-, 1/mm, 1/mm]; z saturates at A/(beta+gamma) = 2.86 mm.
+BW_A, BW_BETA, BW_GAMMA = 1.0, 0.25, 0.10
 K_CREEP_N_MM = np.array([0.03, 0.025])  # Maxwell-branch stiffnesses [N/mm]
 TAU_CREEP_S = np.array([2.0, 15.0])  # Maxwell-branch relaxation times [s]
 
@@ -51,9 +52,9 @@ RX64_RAD_PER_TICK = np.deg2rad(300.0) / 1024  # goal-position resolution [rad]
 
 # --- Light-lace sensors (docs/plant.md, "Sensors") ---------------------------------
 ADC_FULL_SCALE = 4095.0  # 12-bit photodiode reading
-X_REF_MM = 20.0  # displacement that counts as unit strain
+X_REF_MM = 14.0  # displacement that counts as unit strain
 T_REF_N = 2.0  # tension that counts as unit strain
-SENSOR_GAIN = 2.5  # logistic slope: how early a channel saturates
+SENSOR_GAIN = 4.0  # logistic slope: how early a channel saturates
 SENSOR_BASE, SENSOR_SPAN = 0.15, 0.70  # coupled light, as fractions of ADC full scale
 # The fibres are woven evenly around the mesh (azimuth 2 pi j / 11), alternately up and
 # down (elevation +/-35 deg); each feels the strain along its own direction.
@@ -163,7 +164,12 @@ class SoftActuator:
         return self._observe()
 
     def static_position_mm(self, u_rad, settle_s: float = 3.0) -> np.ndarray:
-        """Settled, noise-free positions (K, 3) for held commands u_rad (K, 2); no state changes."""
+        """Settled, noise-free positions (K, 3) [mm] for held commands u_rad (K, 2) [rad].
+
+        Each row starts at rest at x = 0 with the servos already at their (clipped, tick-rounded)
+        goal and is integrated for settle_s [s]; servos, mass and damping have settled by then,
+        the 15 s creep branch has not fully relaxed. The plant's own state is not touched.
+        """
         goal = self._servo_goal(np.asarray(u_rad, float).reshape(-1, 2))
         state = MeshState.at_rest(goal)
         self._settle(state, goal, settle_s)
@@ -171,10 +177,16 @@ class SoftActuator:
 
     # ------------------------------------------------------------------ mechanics
     def _servo_goal(self, u):
-        """The servo clips the goal to its limits and rounds it to its 1024 ticks."""
+        """Goal (B, 2) [rad]: u rounded to RX-64 ticks and kept on the ticks inside the limits.
+
+        Clipping happens in ticks so that rounding cannot carry the goal past a limit that is
+        not itself on a tick (50 deg is 170.67 ticks: the goal stops at 170, not 171).
+        """
         p = self.params
-        u = np.clip(u, p.u_min_rad, p.u_max_rad)
-        return np.round(u / RX64_RAD_PER_TICK) * RX64_RAD_PER_TICK
+        tick_min = np.ceil(np.asarray(p.u_min_rad) / RX64_RAD_PER_TICK)  # (2,)
+        tick_max = np.floor(np.asarray(p.u_max_rad) / RX64_RAD_PER_TICK)  # (2,)
+        ticks = np.clip(np.round(u / RX64_RAD_PER_TICK), tick_min, tick_max)
+        return ticks * RX64_RAD_PER_TICK
 
     def _advance(self, s: MeshState, goal, duration_s):
         """Integrate servos and mesh over duration_s with semi-implicit Euler sub-steps."""
@@ -232,7 +244,8 @@ class SoftActuator:
     def _read_adc(self, t_s):
         p = self.params
         raw = self._raw_sensors(self.state)
-        raw = raw + ADC_FULL_SCALE * (self.drift + p.sensor_noise * self.rng.standard_normal(raw.shape))
+        white = p.sensor_noise * self.rng.standard_normal(raw.shape)  # (B, w)
+        raw = raw + ADC_FULL_SCALE * (self.drift + white)
         raw = raw + self._em_interference(t_s)
         return np.clip(np.round(raw), 0.0, ADC_FULL_SCALE)  # 12-bit quantisation
 
