@@ -83,9 +83,12 @@ def cmd_collect(args) -> int:
 def _train_config(args) -> TrainConfig:
     for name in ("epochs", "rollout_epochs", "folds"):
         _positive("--" + name.replace("_", "-"), getattr(args, name))
-    if args.rollout_steps < 0:
-        raise InputError(f"--rollout-steps {args.rollout_steps}: must be 0 (off) or more")
-    return TrainConfig(epochs=args.epochs, rollout_steps=args.rollout_steps,
+    for name in ("rollout_fresh_steps", "rollout_held_steps"):
+        if getattr(args, name) < 0:
+            raise InputError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be 0 "
+                             "(off) or more")
+    return TrainConfig(epochs=args.epochs, rollout_fresh_steps=args.rollout_fresh_steps,
+                       rollout_held_steps=args.rollout_held_steps,
                        rollout_epochs=args.rollout_epochs, seed=args.seed)
 
 
@@ -93,10 +96,11 @@ def _train_one(name, dataset, args, provenance, out) -> dict:
     t0 = time.time()
     model, report = train(name, dataset, args.folds, _train_config(args), log=_log)
     report["train_seconds"] = round(time.time() - t0, 1)
-    model.provenance = {**provenance, "folds": args.folds, "l2_mm": report["l2_mm"],
-                        "rollout_l2_mm": report["rollout_l2_mm"], "config": report["config"]}
+    model.provenance = {**provenance, "command": " ".join(["nlsoft-min"] + sys.argv[1:]),
+                        **{k: report[k] for k in ("folds", "l2_mm", "rollout_l2_mm",
+                                                  "free_run_l2_mm", "config")}}
     save_model(model, out)
-    _log(f"{describe(model)}: 10-fold L2 {report['l2_mm']['mean']:.3f} +/- "
+    _log(f"{describe(model)}: {args.folds}-fold L2 {report['l2_mm']['mean']:.3f} +/- "
          f"{report['l2_mm']['std']:.3f} mm; wrote {out} ({report['train_seconds']} s)")
     return report
 
@@ -134,14 +138,23 @@ def cmd_train_all(args) -> int:
 
 def results_table(reports) -> str:
     """Markdown table of train reports, for docs/results.md."""
-    lines = ["| model | n_d | d_d | params | float32 bytes | 10-fold L2 [mm] | "
-             "10-step rollout L2 [mm] | train time [s] |",
-             "|---|---|---|---|---|---|---|---|"]
+    def cell(stats):
+        return f"{stats['mean']:.3f} ± {stats['std']:.3f}"
+
+    lines = ["| model | n_d | d_d | params | float32 bytes | L2 one step [mm] | "
+             "L2 10-step rollout [mm] | L2 free run [mm] | same, before rollout training | "
+             "train time [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in reports.items():
+        tf = r.get("teacher_forced")
+        before = (f"{cell(tf['l2_mm'])} / {cell(tf['rollout_l2_mm'])} / "
+                  f"{cell(tf['free_run_l2_mm'])}") if tf else "–"
         lines.append(f"| {name} | {r['n_d']} | {r['d_d']} | {r['n_params']} | "
-                     f"{r['flash_bytes']} | {r['l2_mm']['mean']:.3f} +/- {r['l2_mm']['std']:.3f}"
-                     f" | {r['rollout_l2_mm']['mean']:.3f} +/- {r['rollout_l2_mm']['std']:.3f}"
-                     f" | {r.get('train_seconds', '')} |")
+                     f"{r['flash_bytes']} | {cell(r['l2_mm'])} | {cell(r['rollout_l2_mm'])} | "
+                     f"{cell(r['free_run_l2_mm'])} | {before} | {r.get('train_seconds', '')} |")
+    first = next(iter(reports.values()))
+    lines.append(f"| hold y_t (baseline) | | | | | {cell(first['hold_l2_mm'])} | "
+                 f"{cell(first['hold_rollout_l2_mm'])} | | | |")
     return "\n".join(lines)
 
 
@@ -159,11 +172,14 @@ def _evaluate_models(paths, dataset) -> dict:
 
 def _print_evaluation(results, title) -> None:
     print(title)
-    print(f"{'model':6} {'params':>6} {'bytes':>6} {'L2 one-step [mm]':>17} "
-          f"{'L2 10-step rollout [mm]':>24}")
+    print(f"{'model':6} {'params':>6} {'bytes':>6}  {'L2 [mm]: one step':>17} "
+          f"{'10-step rollout':>15} {'free run':>9}")
     for name, r in results.items():
-        print(f"{name:6} {r['n_params']:6d} {r['flash_bytes']:6d} {r['l2_mm']:17.3f} "
-              f"{r.get('rollout_l2_mm', float('nan')):24.3f}")
+        print(f"{name:6} {r['n_params']:6d} {r['flash_bytes']:6d}  {r['l2_mm']:17.3f} "
+              f"{r.get('rollout_l2_mm', float('nan')):15.3f} {r['free_run_l2_mm']:9.3f}")
+    first = next(iter(results.values()))
+    print(f"{'hold y_t (baseline)':20}  {first['hold_l2_mm']:17.3f} "
+          f"{first.get('hold_rollout_l2_mm', float('nan')):15.3f}")
 
 
 def cmd_evaluate(args) -> int:
@@ -211,8 +227,11 @@ def build_parser() -> argparse.ArgumentParser:
     def train_options(q):
         q.add_argument("--folds", type=int, default=10)
         q.add_argument("--epochs", type=int, default=TrainConfig.epochs)
-        q.add_argument("--rollout-steps", type=int, default=TrainConfig.rollout_steps,
-                       help="K of the rollout fine-tuning (0: teacher forcing only)")
+        q.add_argument("--rollout-fresh-steps", type=int,
+                       default=TrainConfig.rollout_fresh_steps,
+                       help="K of the fine-tuning rollouts with sensors read afresh (0: off)")
+        q.add_argument("--rollout-held-steps", type=int, default=TrainConfig.rollout_held_steps,
+                       help="K of the fine-tuning rollouts with sensors held (0: off)")
         q.add_argument("--rollout-epochs", type=int, default=TrainConfig.rollout_epochs)
         q.add_argument("--seed", type=int, default=0, help="initialisation and shuffling seed")
         q.add_argument("--json", help="write the report as JSON here ('-': stdout)")

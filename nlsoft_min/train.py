@@ -6,18 +6,21 @@ data, and the paper's 10-fold time-series split: expanding windows, each fold tr
 on everything before its test block and never on the future, reporting the L2 error in
 mm as mean +/- std over the folds.
 
-Two ways to pose the training problem, both through one function, ``rollout_loss``:
+The training problem is posed through one function, ``rollout_loss``:
 - teacher forcing (K = 1): alpha holds measured past positions, as in the paper's
   offline error;
-- K-step rollouts (K > 1): alpha is fed the model's own predictions and the sensors l_t
-  are held over the K steps, exactly as the controller uses h over its horizon
-  (FACTS.md: "Judge models the way the controller uses them"). Gradients flow back
-  through the fed-back predictions (back-propagation through the recursion).
+- K-step rollouts (K > 1): alpha is fed the model's own predictions, as the controller
+  feeds it (FACTS.md: "Judge models the way the controller uses them"). Gradients flow
+  back through the fed-back predictions (back-propagation through the recursion). The
+  sensors are either held at l_t over the K steps, as over the controller's horizon, or
+  read afresh each step, as when the controller's estimate of y runs from sample to
+  sample with no motion capture. The fine-tuning stage minimises the sum of both:
+  J = J_fresh(K = rollout_fresh_steps) + J_held(K = rollout_held_steps).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -36,11 +39,13 @@ class TrainConfig:
     lr: float = 3e-3
     patience: int = 6  # epochs without a better validation loss before stopping
     val_fraction: float = 0.1  # held-out tail of the training data for early stopping
-    rollout_steps: int = EVAL_HORIZON  # K of the rollout fine-tuning; 0 switches it off
-    rollout_epochs: int = 12
+    # Rollout fine-tuning; both K = 0 switch it off. 60 samples = 0.5 s, long enough for
+    # the estimate to drift if the model leans on alpha instead of the sensors.
+    rollout_fresh_steps: int = 60  # K with sensors read afresh (the running estimate)
+    rollout_held_steps: int = EVAL_HORIZON  # K with sensors held (the prediction horizon)
+    rollout_epochs: int = 60
     rollout_lr: float = 1e-3
-    rollout_sensors: str = "held"  # "held": l_t over the K steps (the horizon); "fresh": l_{t+j}
-    max_samples_per_epoch: int = 60000  # windows drawn per epoch (all of them if fewer)
+    max_samples_per_epoch: int = 240000  # step evaluations per epoch, for training and validation
     grad_clip: float = 5.0  # global gradient-norm clip, keeps rollout training stable
     seed: int = 0
 
@@ -125,30 +130,44 @@ def rollout_loss(model: RecursiveModel, X, Y, starts, K: int, held_sensors=True,
     return loss, y_hat, total
 
 
-def _flat_grads(model, grads):
-    return [grads[i][name] for i, name, _ in model.param_arrays()]
+def _objective(model, X, Y, starts, terms, grads=False):
+    """Sum of rollout_loss over terms [(K, held_sensors), ...] from the same starts."""
+    total, total_g = 0.0, None
+    for K, held in terms:
+        loss, _, g = rollout_loss(model, X, Y, starts, K, held, grads)
+        total += loss
+        if grads:
+            total_g = g if total_g is None else [{k: a[k] + b[k] for k in a}
+                                                 for a, b in zip(total_g, g)]
+    return total, total_g
 
 
-def _run_epochs(model, X, Y, train_starts, val_starts, K, epochs, lr, cfg, rng, log, label):
-    """Adam epochs on K-step rollouts with early stopping; keeps the best parameters."""
+def _run_epochs(model, X, Y, tr_idx, va_idx, terms, epochs, lr, cfg, rng, log, label):
+    """Adam epochs on the rollout terms, early stopping on the held-out rows; keeps the best."""
+    K = max(k for k, _ in terms)
+    train_starts = rollout_starts(tr_idx, K)
+    val_starts = len(tr_idx) + rollout_starts(va_idx, K)  # rows of the held-out tail
+    if len(train_starts) == 0 or len(val_starts) == 0:
+        raise InputError(f"too little data for {K}-step rollouts: use more data or a smaller K")
+    per_epoch = max(1, min(len(train_starts), cfg.max_samples_per_epoch // K))
+    if len(val_starts) > per_epoch:  # evenly spaced, so every epoch is judged on the same rows
+        val_starts = val_starts[np.linspace(0, len(val_starts) - 1, per_epoch).astype(int)]
     arrays = [arr for _, _, arr in model.param_arrays()]
     opt = Adam(arrays, lr)
     best_loss, best, stale = np.inf, [a.copy() for a in arrays], 0
-    per_epoch = max(1, min(len(train_starts), cfg.max_samples_per_epoch // K))
-    held = cfg.rollout_sensors == "held"
     for epoch in range(epochs):
         order = rng.permutation(train_starts)[:per_epoch]
         train_loss = 0.0
         for b in range(0, len(order), cfg.batch):
             batch = order[b:b + cfg.batch]
-            loss, _, g = rollout_loss(model, X, Y, batch, K, held, grads=True)
-            flat = _flat_grads(model, g)
+            loss, g = _objective(model, X, Y, batch, terms, grads=True)
+            flat = [g[i][name] for i, name, _ in model.param_arrays()]
             norm = np.sqrt(sum(float(np.sum(x * x)) for x in flat))
             if norm > cfg.grad_clip:
                 flat = [x * (cfg.grad_clip / norm) for x in flat]
             opt.step(flat)
             train_loss += loss * len(batch)
-        val_loss = rollout_loss(model, X, Y, val_starts, K, held)[0]
+        val_loss = _objective(model, X, Y, val_starts, terms)[0]
         if log:
             log(f"{label} epoch {epoch + 1}/{epochs}: train {train_loss / len(order):.4f} "
                 f"val {val_loss:.4f} mm^2")
@@ -169,8 +188,14 @@ def _split(t_index, val_fraction):
     return t_index[:-n_val], t_index[-n_val:]
 
 
+def rollout_terms(cfg: TrainConfig):
+    """The fine-tuning objective's terms [(K, held_sensors)]; empty when switched off."""
+    return [(k, held) for k, held in ((cfg.rollout_fresh_steps, False),
+                                      (cfg.rollout_held_steps, True)) if k > 1]
+
+
 def fit(model: RecursiveModel, X, Y, t_index, cfg: TrainConfig, log=None, label="train"):
-    """Train on windows (X, Y): teacher forcing, then K-step rollout fine-tuning.
+    """Train on windows (X, Y): teacher forcing, then rollout fine-tuning.
 
     The last ``val_fraction`` of the rows (in time order) is held out for early
     stopping. Normalisation constants come from the training rows.
@@ -178,23 +203,21 @@ def fit(model: RecursiveModel, X, Y, t_index, cfg: TrainConfig, log=None, label=
     rng = np.random.default_rng(cfg.seed)
     tr_idx, va_idx = _split(t_index, cfg.val_fraction)
     fit_normalisation(model, X[:len(tr_idx)], Y[:len(tr_idx)])
-    _run_epochs(model, X, Y, rollout_starts(tr_idx, 1), len(tr_idx) + rollout_starts(va_idx, 1),
-                1, cfg.epochs, cfg.lr, cfg, rng, log, f"{label} one-step")
+    _run_epochs(model, X, Y, tr_idx, va_idx, [(1, True)], cfg.epochs, cfg.lr, cfg, rng, log,
+                f"{label} one-step")
     fine_tune(model, X, Y, t_index, cfg, log, label)
     return model
 
 
 def fine_tune(model: RecursiveModel, X, Y, t_index, cfg: TrainConfig, log=None, label="train"):
-    """The rollout stage: K-step rollouts, held sensors, alpha from the model's predictions."""
-    K = cfg.rollout_steps
-    if K < 2:
-        return model
-    rng = np.random.default_rng(cfg.seed + 1)
-    tr_idx, va_idx = _split(t_index, cfg.val_fraction)
-    tr, va = rollout_starts(tr_idx, K), len(tr_idx) + rollout_starts(va_idx, K)
-    if len(tr) and len(va):
-        _run_epochs(model, X, Y, tr, va, K, cfg.rollout_epochs, cfg.rollout_lr, cfg, rng, log,
-                    f"{label} rollout K={K}")
+    """The rollout stage: alpha from the model's own predictions, sensors fresh and held."""
+    terms = rollout_terms(cfg)
+    if terms:
+        rng = np.random.default_rng(cfg.seed + 1)
+        tr_idx, va_idx = _split(t_index, cfg.val_fraction)
+        name = " + ".join(f"K={k} {'held' if held else 'fresh'}" for k, held in terms)
+        _run_epochs(model, X, Y, tr_idx, va_idx, terms, cfg.rollout_epochs, cfg.rollout_lr,
+                    cfg, rng, log, f"{label} rollout {name}")
     return model
 
 
@@ -272,10 +295,11 @@ def train(architecture: str, dataset: Dataset, folds: int = 10, cfg: TrainConfig
           log=None):
     """Cross-validate, then train the model to ship on all the data.
 
-    Returns (model, report): report = {"model", "n_params", "flash_bytes", "l2_mm": {"mean",
-    "std", "folds"}, "rollout_l2_mm": {...}, "teacher_forced_rollout_l2_mm": {...}}.
-    The rollout fine-tuning's effect is measured per fold: the rollout error of the
-    same fold's model before the fine-tuning is reported beside it.
+    Returns (model, report). report["l2_mm"] = {"mean", "std", "folds"} is the paper's
+    offline L2 error over the folds' test blocks; "rollout_l2_mm" and "free_run_l2_mm"
+    are the errors the controller will see (``evaluate``), "hold_*" the persistence
+    baseline. With rollout fine-tuning on, each fold is evaluated before it as well
+    ("teacher_forced"), which measures whether the rollout training helps.
     """
     cfg = cfg or TrainConfig()
     if architecture not in ARCHITECTURES:
@@ -283,34 +307,34 @@ def train(architecture: str, dataset: Dataset, folds: int = 10, cfg: TrainConfig
                          f"{', '.join(ARCHITECTURES)}")
     spec = ARCHITECTURES[architecture]
     X, Y, t_index = windows(dataset, spec["n_d"], spec["d_d"])
-    one_step, rollout, before = [], [], []
+    after, before = [], []
     for k, (tr, te) in enumerate(fold_blocks(len(X), folds)):
-        fold_cfg = TrainConfig(**{**asdict(cfg), "rollout_steps": 0, "seed": cfg.seed + k})
+        label = f"fold {k + 1}/{folds}"
+        fold_cfg = TrainConfig(**{**asdict(cfg), "seed": cfg.seed + k})
         model = RecursiveModel(architecture, seed=cfg.seed + k)
-        fit(model, X[tr], Y[tr], t_index[tr], fold_cfg, log, f"fold {k + 1}/{folds}")
-        if cfg.rollout_steps > 1:
-            before.append(evaluate_windows(model, X[te], Y[te], t_index[te])["rollout_l2_mm"])
-            fold_cfg.rollout_steps = cfg.rollout_steps
-            fine_tune(model, X[tr], Y[tr], t_index[tr], fold_cfg, log, f"fold {k + 1}/{folds}")
-        res = evaluate_windows(model, X[te], Y[te], t_index[te])
-        one_step.append(res["l2_mm"])
-        rollout.append(res["rollout_l2_mm"])
+        fit(model, X[tr], Y[tr], t_index[tr],
+            replace(fold_cfg, rollout_fresh_steps=0, rollout_held_steps=0), log, label)
+        if rollout_terms(cfg):
+            before.append(evaluate_windows(model, X[te], Y[te], t_index[te]))
+            fine_tune(model, X[tr], Y[tr], t_index[tr], fold_cfg, log, label)
+        after.append(evaluate_windows(model, X[te], Y[te], t_index[te]))
         if log:
-            log(f"fold {k + 1}/{folds}: test L2 {res['l2_mm']:.3f} mm, "
-                f"{EVAL_HORIZON}-step rollout L2 {res['rollout_l2_mm']:.3f} mm")
+            log(f"{label}: test L2 {after[-1]['l2_mm']:.3f} mm, {EVAL_HORIZON}-step rollout "
+                f"{after[-1]['rollout_l2_mm']:.3f} mm, free run {after[-1]['free_run_l2_mm']:.3f}"
+                f" mm")
     model = RecursiveModel(architecture, seed=cfg.seed)
     fit(model, X, Y, t_index, cfg, log, "final")
-    report = {
-        "model": architecture,
-        "n_d": model.n_d, "d_d": model.d_d,
-        "n_params": model.n_params,
-        "flash_bytes": model.flash_bytes,
-        "l2_mm": _stats(one_step),
-        "rollout_l2_mm": {**_stats(rollout), "horizon": EVAL_HORIZON},
-    }
+    report = {"model": architecture, "n_d": model.n_d, "d_d": model.d_d,
+              "n_params": model.n_params, "flash_bytes": model.flash_bytes,
+              "folds": folds, "samples": int(len(X)), "rollout_horizon": EVAL_HORIZON}
+    for key in ("l2_mm", "rollout_l2_mm", "free_run_l2_mm", "hold_l2_mm", "hold_rollout_l2_mm"):
+        report[key] = _stats([r[key] for r in after])
     if before:
-        report["teacher_forced_rollout_l2_mm"] = {**_stats(before), "horizon": EVAL_HORIZON}
-        report["rollout_training_lowers_rollout_error"] = bool(np.mean(rollout) < np.mean(before))
+        report["teacher_forced"] = {key: _stats([r[key] for r in before])
+                                    for key in ("l2_mm", "rollout_l2_mm", "free_run_l2_mm")}
+        for key in ("rollout_l2_mm", "free_run_l2_mm"):
+            lowered = report[key]["mean"] < report["teacher_forced"][key]["mean"]
+            report[f"rollout_training_lowers_{key[:-3]}"] = bool(lowered)
     report["config"] = asdict(cfg)
     return model, report
 

@@ -49,7 +49,8 @@ def test_collect_writes_the_documented_csv(tmp_path):
 def test_train_writes_weights_and_a_json_report(log_csv, tmp_path):
     out = tmp_path / "gru.json"
     result = run("train", "--model", "gru", "--data", log_csv, "--folds", 2, "--epochs", 2,
-                 "--rollout-steps", 3, "--rollout-epochs", 1, "--out", out, "--json", "-")
+                 "--rollout-fresh-steps", 6, "--rollout-held-steps", 3, "--rollout-epochs", 1,
+                 "--out", out, "--json", "-")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["model"] == "gru" and report["n_params"] == 468
@@ -59,7 +60,7 @@ def test_train_writes_weights_and_a_json_report(log_csv, tmp_path):
     assert weights["provenance"]["l2_mm"] == report["l2_mm"]
     evaluated = run("evaluate", "--weights", out, "--data", log_csv, "--json", "-")
     assert evaluated.returncode == 0, evaluated.stderr
-    assert "L2 one-step" in evaluated.stdout
+    assert "L2 [mm]: one step" in evaluated.stdout and "free run" in evaluated.stdout
 
 
 def test_unknown_model_name(log_csv, tmp_path):

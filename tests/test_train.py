@@ -106,7 +106,8 @@ def small_twin_data():
 def test_training_learns_the_twin(small_twin_data):
     """A short run of both stages reaches sub-millimetre one-step error on held-out data."""
     X, Y, t_index = data.windows(small_twin_data, 2, 2)
-    cfg = TrainConfig(epochs=6, rollout_steps=5, rollout_epochs=2, max_samples_per_epoch=20000)
+    cfg = TrainConfig(epochs=6, rollout_fresh_steps=12, rollout_held_steps=5, rollout_epochs=2,
+                       max_samples_per_epoch=20000)
     model = RecursiveModel("gru", seed=0)
     n_train = int(0.8 * len(X))
     fit(model, X[:n_train], Y[:n_train], t_index[:n_train], cfg)
@@ -120,12 +121,16 @@ def test_training_learns_the_twin(small_twin_data):
 
 
 def test_train_report_has_the_promised_keys(small_twin_data):
-    cfg = TrainConfig(epochs=2, rollout_steps=3, rollout_epochs=1, max_samples_per_epoch=5000)
+    cfg = TrainConfig(epochs=2, rollout_fresh_steps=6, rollout_held_steps=3, rollout_epochs=1,
+                       max_samples_per_epoch=5000)
     model, report = train("fc", small_twin_data, folds=2, cfg=cfg)
     for key in ("model", "n_params", "flash_bytes"):
         assert key in report
     assert report["model"] == "fc" and report["n_params"] == 243
     assert len(report["l2_mm"]["folds"]) == 2
     assert report["l2_mm"]["mean"] == pytest.approx(np.mean(report["l2_mm"]["folds"]))
-    assert isinstance(report["rollout_training_lowers_rollout_error"], bool)
+    for key in ("rollout_l2_mm", "free_run_l2_mm", "hold_l2_mm"):
+        assert len(report[key]["folds"]) == 2
+    assert report["teacher_forced"]["l2_mm"]["mean"] > 0
+    assert isinstance(report["rollout_training_lowers_rollout_l2"], bool)
     assert np.isfinite(model.predict(np.zeros((1, model.p)))).all()
