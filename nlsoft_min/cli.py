@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 from nlsoft_min import data
 from nlsoft_min.errors import InputError
+from nlsoft_min.files import atomic_open
 from nlsoft_min.model import ARCHITECTURES, FLASH_LIMIT_BYTES, describe, load_model, save_model
 from nlsoft_min.train import TrainConfig, evaluate, train
 
@@ -41,13 +40,8 @@ def _write_text(path: str, text: str) -> None:
     if path == "-":
         sys.stdout.write(text)
         return
-    target = Path(path)
-    if target.parent and not target.parent.exists():
-        raise InputError(f"{path}: folder {target.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_open(path) as f:
         f.write(text)
-    os.replace(tmp, target)
 
 
 def _write_json(path: str | None, doc) -> None:
@@ -171,15 +165,15 @@ def _evaluate_models(paths, dataset) -> dict:
 
 
 def _print_evaluation(results, title) -> None:
-    print(title)
-    print(f"{'model':6} {'params':>6} {'bytes':>6}  {'L2 [mm]: one step':>17} "
-          f"{'10-step rollout':>15} {'free run':>9}")
+    print(f"{title}; L2 errors in mm")
+    print(f"{'model':8}{'params':>6}{'bytes':>7}{'one step':>10}{'10-step rollout':>17}"
+          f"{'free run':>10}")
     for name, r in results.items():
-        print(f"{name:6} {r['n_params']:6d} {r['flash_bytes']:6d}  {r['l2_mm']:17.3f} "
-              f"{r.get('rollout_l2_mm', float('nan')):15.3f} {r['free_run_l2_mm']:9.3f}")
+        print(f"{name:8}{r['n_params']:6d}{r['flash_bytes']:7d}{r['l2_mm']:10.3f}"
+              f"{r.get('rollout_l2_mm', float('nan')):17.3f}{r['free_run_l2_mm']:10.3f}")
     first = next(iter(results.values()))
-    print(f"{'hold y_t (baseline)':20}  {first['hold_l2_mm']:17.3f} "
-          f"{first.get('hold_rollout_l2_mm', float('nan')):15.3f}")
+    print(f"{'hold y_t':21}{first['hold_l2_mm']:10.3f}"
+          f"{first.get('hold_rollout_l2_mm', float('nan')):17.3f}{'-':>10}")
 
 
 def cmd_evaluate(args) -> int:

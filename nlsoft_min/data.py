@@ -20,11 +20,9 @@ from u_t, ..., u_{t-n_d+1}, y_t, ..., y_{t-d_d+1} and l_t.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
 import os
-import secrets
 import warnings
 import zipfile
 from collections.abc import Callable
@@ -35,6 +33,7 @@ import numpy as np
 
 from nlsoft_min import excitation
 from nlsoft_min.errors import InputError
+from nlsoft_min.files import atomic_open
 from nlsoft_min.plant import DT_S, M_SERVOS, N_AXES, W_SENSORS, PlantParams, SoftActuator
 
 # CSV columns: t [s], u0 u1 [rad], l0..l10 [normalised], y0 y1 y2 [mm].
@@ -183,36 +182,15 @@ def save(dataset: Dataset, path: str | os.PathLike) -> None:
     """
     path = Path(path)
     suffix = _suffix(path)
-    if not path.parent.is_dir():
-        raise InputError(f"{path}: folder '{path.parent}' does not exist")
-    # Same folder (os.replace cannot cross file systems); a unique name per call.
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "xb") as f:  # "x": never overwrite; mode follows the umask
-            if suffix == ".npz":
-                np.savez(
-                    f, t=dataset.t_s, u=dataset.u_rad, l=dataset.sensors, y=dataset.position_mm
-                )
-            else:
-                table = np.column_stack(
-                    [dataset.t_s, dataset.u_rad, dataset.sensors, dataset.position_mm]
-                )  # (T, 17)
-                np.savetxt(
-                    f,
-                    table,
-                    fmt=CSV_FORMATS,
-                    delimiter=",",
-                    header=",".join(COLUMNS),
-                    comments="",
-                    encoding="utf-8",
-                )
-        os.replace(tmp, path)
-    except BaseException as e:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        if isinstance(e, OSError):
-            raise InputError(f"{path}: cannot write ({e.strerror or e})") from e
-        raise
+    with atomic_open(path, binary=True) as f:
+        if suffix == ".npz":
+            np.savez(f, t=dataset.t_s, u=dataset.u_rad, l=dataset.sensors, y=dataset.position_mm)
+        else:
+            table = np.column_stack(
+                [dataset.t_s, dataset.u_rad, dataset.sensors, dataset.position_mm]
+            )  # (T, 17)
+            np.savetxt(f, table, fmt=CSV_FORMATS, delimiter=",", header=",".join(COLUMNS),
+                       comments="", encoding="utf-8")
 
 
 def load(path: str | os.PathLike) -> Dataset:

@@ -23,13 +23,12 @@ positions in mm, sensors as logged) and returns millimetres.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from nlsoft_min.errors import InputError
+from nlsoft_min.files import atomic_open
 from nlsoft_min.layers import make_layer, n_params
 
 M_INPUTS, N_OUTPUTS, W_SENSORS = 2, 3, 11  # m, n, w of the paper
@@ -211,18 +210,9 @@ def model_to_dict(model: RecursiveModel) -> dict:
 
 def save_model(model: RecursiveModel, path) -> None:
     """Write the weights file atomically (temporary file, then rename)."""
-    path = Path(path)
     text = json.dumps(model_to_dict(model), indent=1, allow_nan=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as f:
+        f.write(text + "\n")
 
 
 def load_model(path, dtype=np.float64) -> RecursiveModel:

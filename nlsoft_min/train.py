@@ -125,9 +125,15 @@ def rollout_loss(model: RecursiveModel, X, Y, starts, K: int, held_sensors=True,
         dx = dx_n / model.x_scale  # (S, p) raw-input gradient
         for k in range(min(j, dd)):
             d_yhat[:, j - k - 1] += dx[:, a0 + k * n: a0 + (k + 1) * n]
-        total = g if total is None else [{key: t[key] + gi[key] for key in t}
-                                         for t, gi in zip(total, g)]
+        total = _add_grads(total, g)
     return loss, y_hat, total
+
+
+def _add_grads(a, b):
+    """Sum of two per-layer gradient lists; None counts as zero."""
+    if a is None:
+        return b
+    return [{key: x[key] + y[key] for key in x} for x, y in zip(a, b)]
 
 
 def _objective(model, X, Y, starts, terms, grads=False):
@@ -137,8 +143,7 @@ def _objective(model, X, Y, starts, terms, grads=False):
         loss, _, g = rollout_loss(model, X, Y, starts, K, held, grads)
         total += loss
         if grads:
-            total_g = g if total_g is None else [{k: a[k] + b[k] for k in a}
-                                                 for a, b in zip(total_g, g)]
+            total_g = _add_grads(total_g, g)
     return total, total_g
 
 

@@ -60,7 +60,7 @@ def test_train_writes_weights_and_a_json_report(log_csv, tmp_path):
     assert weights["provenance"]["l2_mm"] == report["l2_mm"]
     evaluated = run("evaluate", "--weights", out, "--data", log_csv, "--json", "-")
     assert evaluated.returncode == 0, evaluated.stderr
-    assert "L2 [mm]: one step" in evaluated.stdout and "free run" in evaluated.stdout
+    assert "one step" in evaluated.stdout and "free run" in evaluated.stdout
 
 
 def test_unknown_model_name(log_csv, tmp_path):

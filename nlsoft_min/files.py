@@ -1,0 +1,35 @@
+"""Writing files so that a failure never damages what is already on disk."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+from pathlib import Path
+
+from nlsoft_min.errors import InputError
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, binary: bool = False):
+    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
+
+    The temporary file sits in the same folder (os.replace cannot cross file systems),
+    under a unique name, opened with "x" so it never overwrites anything; its mode
+    follows the umask, like any new file. On any error it is removed and ``path`` is
+    left as it was; an OSError becomes an InputError naming ``path``.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise InputError(f"{path}: folder '{path.parent}' does not exist")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "xb" if binary else "x", encoding=None if binary else "utf-8") as f:
+            yield f
+        os.replace(tmp, path)
+    except BaseException as e:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise InputError(f"{path}: cannot write ({e.strerror or e})") from e
+        raise
