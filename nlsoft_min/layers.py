@@ -116,16 +116,22 @@ class Dense:
         y = _activate(a, self.activation)  # (B, n_out)   (D2)
         return y, None, (x, a, y)
 
-    def backward(self, dy, dstate, cache):
-        """dy (B, n_out) -> (dx (B, n_in), None, grads); ``dstate`` is ignored."""
+    def backward(self, dy, dstate, cache, need_grads=True):
+        """dy (B, n_out) -> (dx (B, n_in), None, grads); ``dstate`` is ignored.
+
+        With ``need_grads=False`` only dx is computed (grads is None): what the
+        controller's derivatives need, at half the multiply-adds.
+        """
         x, a, y = cache
         W = self.params["weight"]
         dy = np.asarray(dy, dtype=self.dtype)
         da = _activation_backward(dy, a, y, self.activation)  # (B, n_out)   from (D2)
-        grads = {
-            "weight": np.dot(da.T, x),  # (n_out, n_in)   from (D1)
-            "bias": np.sum(da, axis=0),  # (n_out,)   from (D1)
-        }
+        grads = None
+        if need_grads:
+            grads = {
+                "weight": np.dot(da.T, x),  # (n_out, n_in)   from (D1)
+                "bias": np.sum(da, axis=0),  # (n_out,)   from (D1)
+            }
         dx = np.dot(da, W)  # (B, n_in)   from (D1)
         return dx, None, grads
 
@@ -189,9 +195,10 @@ class GRU:
         h_new = (1.0 - z) * n + z * h  # (B, H)   (G4)
         return h_new, h_new, (x, h, r, z, n, hn)
 
-    def backward(self, dy, dstate, cache):
+    def backward(self, dy, dstate, cache, need_grads=True):
         """dy, dstate: dLoss/dh' (B, H) from the output and from the state, each
-        may be None -> (dx (B, n_in), dh (B, H), grads)."""
+        may be None -> (dx (B, n_in), dh (B, H), grads); grads is None unless
+        ``need_grads``."""
         x, h, r, z, n, hn = cache
         p = self.params
         H = self.n_hidden
@@ -214,12 +221,14 @@ class GRU:
         dgh[:, :H] = da_r
         dgh[:, H : 2 * H] = da_z
         dgh[:, 2 * H :] = da_n * r  # from (G3): gh's n-slice is multiplied by r
-        grads = {
-            "weight_ih": np.dot(dgi.T, x),  # (3H, n_in)
-            "weight_hh": np.dot(dgh.T, h),  # (3H, H)
-            "bias_ih": np.sum(dgi, axis=0),  # (3H,)
-            "bias_hh": np.sum(dgh, axis=0),  # (3H,)
-        }
+        grads = None
+        if need_grads:
+            grads = {
+                "weight_ih": np.dot(dgi.T, x),  # (3H, n_in)
+                "weight_hh": np.dot(dgh.T, h),  # (3H, H)
+                "bias_ih": np.sum(dgi, axis=0),  # (3H,)
+                "bias_hh": np.sum(dgh, axis=0),  # (3H,)
+            }
         dx = np.dot(dgi, p["weight_ih"])  # (B, n_in)
         dh += np.dot(dgh, p["weight_hh"])  # (B, H)   paths through (G1)-(G3)
         return dx, dh, grads
@@ -293,9 +302,10 @@ class LSTM:
         h_new = o * tc  # (B, H)   (L6)
         return h_new, (h_new, c_new), (x, h, c, i, f, g, o, tc)
 
-    def backward(self, dy, dstate, cache):
+    def backward(self, dy, dstate, cache, need_grads=True):
         """dy: dLoss/dh' (B, H) or None; dstate: (dh', dc') of (B, H), None, or with
-        None entries -> (dx (B, n_in), (dh, dc) (B, H) each, grads)."""
+        None entries -> (dx (B, n_in), (dh, dc) (B, H) each, grads); grads is None
+        unless ``need_grads``."""
         x, h, c, i, f, g, o, tc = cache
         p = self.params
         H = self.n_hidden
@@ -319,13 +329,15 @@ class LSTM:
         da[:, H : 2 * H] = df * (f * (1.0 - f))  # from (L2)
         da[:, 2 * H : 3 * H] = dg * (1.0 - g * g)  # from (L3)
         da[:, 3 * H :] = do * (o * (1.0 - o))  # from (L4)
-        db = np.sum(da, axis=0)  # (4H,)   a holds b_ih + b_hh, so both get db
-        grads = {
-            "weight_ih": np.dot(da.T, x),  # (4H, n_in)
-            "weight_hh": np.dot(da.T, h),  # (4H, H)
-            "bias_ih": db,
-            "bias_hh": db.copy(),
-        }
+        grads = None
+        if need_grads:
+            db = np.sum(da, axis=0)  # (4H,)   a holds b_ih + b_hh, so both get db
+            grads = {
+                "weight_ih": np.dot(da.T, x),  # (4H, n_in)
+                "weight_hh": np.dot(da.T, h),  # (4H, H)
+                "bias_ih": db,
+                "bias_hh": db.copy(),
+            }
         dx = np.dot(da, p["weight_ih"])  # (B, n_in)
         dh = np.dot(da, p["weight_hh"])  # (B, H)
         return dx, (dh, dc), grads

@@ -127,14 +127,18 @@ class RecursiveModel:
             caches.append(cache)
         return a, new_states, caches
 
-    def backward_normalised(self, d_out, caches, d_states=None):
-        """Back through the layers: d_out (B, n) -> (dx_n (B, p), d_states_prev, grads)."""
+    def backward_normalised(self, d_out, caches, d_states=None, need_grads=True):
+        """Back through the layers: d_out (B, n) -> (dx_n (B, p), d_states_prev, grads).
+
+        ``need_grads=False`` skips the parameter gradients (grads entries are None).
+        """
         if d_states is None:
             d_states = [None] * len(self.layers)
         grads, d_prev = [None] * len(self.layers), [None] * len(self.layers)
         d = d_out
         for i in range(len(self.layers) - 1, -1, -1):
-            d, d_prev[i], grads[i] = self.layers[i].backward(d, d_states[i], caches[i])
+            d, d_prev[i], grads[i] = self.layers[i].backward(d, d_states[i], caches[i],
+                                                             need_grads)
         return d, d_prev, grads
 
     def normalise(self, x):

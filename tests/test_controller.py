@@ -1,0 +1,175 @@
+"""The closed loop (controller.py) on the twin, and ``step`` under arbitrary inputs.
+
+These tests check safety, not tracking quality: every command is finite and inside the
+servo limits whatever the inputs, and ``fault`` says exactly when an input was refused.
+"""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nlsoft_min import load_model
+from nlsoft_min.controller import Controller, ControllerConfig
+from nlsoft_min.derivatives import MODES
+from nlsoft_min.errors import InputError
+from nlsoft_min.model import N_OUTPUTS, W_SENSORS
+from nlsoft_min.plant import SoftActuator
+
+OFFSET_MM = np.array([0.0, 1.0, 1.0])  # the held reference: neutral point + this [mm]
+GRU = load_model("weights/gru.json")
+
+
+def start(seed=0):
+    """The twin reset at its start pose, and that pose's settled (neutral) position [mm]."""
+    plant = SoftActuator(seed=seed)
+    obs = plant.reset()
+    u0 = np.asarray(plant.params.u_start_rad, float)
+    y0 = plant.static_position_mm(u0[None])[0]
+    return plant, obs, u0, y0
+
+
+PLANT, OBS0, U0, Y0 = start()
+
+
+def limits(config):
+    return np.asarray(config.u_min_rad), np.asarray(config.u_max_rad)
+
+
+def check_command(u, config, where):
+    lo, hi = limits(config)
+    assert u.shape == (2,) and np.all(np.isfinite(u)), f"{where}: u={u}"
+    assert np.all(u >= lo) and np.all(u <= hi), f"{where}: u={u} outside [{lo}, {hi}]"
+
+
+def run(model, config, steps, reference=None, seed=0):
+    plant, obs, u0, y0 = start(seed)
+    ctl = Controller(model, config)
+    ctl.reset(u0, y0)
+    ref = np.tile(y0 + OFFSET_MM, (config.N, 1)) if reference is None else reference
+    us = []
+    for k in range(steps):
+        u = ctl.step(obs.sensors, ref)
+        check_command(u, config, f"step {k}")
+        assert ctl.fault is None, f"step {k}: fault {ctl.fault!r} on valid inputs"
+        assert np.all(np.isfinite(ctl.y_hat)), f"step {k}: y_hat={ctl.y_hat}"
+        obs = plant.step(u)
+        us.append(u)
+    return ctl, np.array(us)
+
+
+def test_gru_closed_loop_200_steps_on_the_twin():
+    config = ControllerConfig()
+    ctl, us = run(GRU, config, 200)
+    assert ctl.fault_counts == {"sensors": 0, "reference": 0, "solver": 0}
+    # It acts (tracking quality is not judged here: see docs/controller.md, "Status").
+    assert np.max(np.abs(us - U0)) > 1e-3, "the controller never left the start pose"
+
+
+@pytest.mark.parametrize("arch", ["fc", "gru", "lstm"])
+@pytest.mark.parametrize("mode", MODES)
+def test_every_derivative_mode_runs(arch, mode):
+    config = ControllerConfig(mode=mode, Nc=2, N=6)  # Nc = 2: mixed second derivatives too
+    ctl, _ = run(load_model(f"weights/{arch}.json"), config, 5)
+    assert ctl.fault_counts["solver"] == 0
+
+
+# ---------------------------------------------------------------- degenerate problems
+def zero_model():
+    """GRU with every weight and bias zero: h is constant, D = 0 and d2 = 0."""
+    model = load_model("weights/gru.json")
+    for layer in model.layers:
+        for arr in layer.params.values():
+            arr[...] = 0.0
+    return model
+
+
+DEGENERATE = [
+    ("zero-weights", zero_model, {}),
+    ("Q=0,Lam tiny", lambda: GRU, {"Q": (0.0, 0.0, 0.0), "Lam": (1e-12, 1e-12)}),
+    ("zero-weights,Q=0,Lam=0", zero_model, {"Q": (0.0, 0.0, 0.0), "Lam": (0.0, 0.0)}),
+    ("huge Q", lambda: GRU, {"Q": (1e8, 1e8, 1e8), "Lam": (1e-8, 1e-8)}),
+]
+
+
+@pytest.mark.parametrize("name,make,overrides", DEGENERATE, ids=[d[0] for d in DEGENERATE])
+@pytest.mark.parametrize("mode", MODES)
+def test_degenerate_problems_stay_finite_and_in_limits(name, make, overrides, mode):
+    config = ControllerConfig(mode=mode, Nc=2, **overrides)
+    run(make(), config, 20)
+
+
+def test_reset_refuses_non_finite_start():
+    ctl = Controller(GRU)
+    with pytest.raises(InputError):
+        ctl.reset([np.nan, 0.0], Y0)
+    with pytest.raises(InputError):
+        ctl.reset(U0, [0.0, np.inf, 0.0])
+
+
+# ---------------------------------------------------------------- arbitrary inputs
+CONFIG = ControllerConfig()  # N = 8
+N = CONFIG.N
+BAD_SENSORS = ("nan", "+inf", "-inf", "huge", "negative", "above", "short", "long", "empty",
+               "text", "none")
+BAD_REFERENCES = ("nan", "+inf", "outside", "huge", "short", "wide", "transposed", "flat",
+                  "scalar", "text")
+
+
+def sensors_of(kind, rng_vals):
+    """A sensor input of the given kind; 'valid' is the twin's reading, jittered in [0, 1]."""
+    good = np.clip(OBS0.sensors + 0.05 * rng_vals[:W_SENSORS], 0.0, 1.0)
+    i = int(abs(rng_vals[0]) * 1e3) % W_SENSORS
+    bad = good.copy()
+    if kind == "valid":
+        return good
+    if kind in ("nan", "+inf", "-inf", "huge", "negative", "above"):
+        bad[i] = {"nan": np.nan, "+inf": np.inf, "-inf": -np.inf, "huge": 1e300,
+                  "negative": -0.5, "above": 2.0}[kind]
+        return bad
+    return {"short": good[:-1], "long": np.r_[good, 0.5], "empty": np.zeros(0),
+            "text": "light lace", "none": [None] * W_SENSORS}[kind]
+
+
+def reference_of(kind, rng_vals):
+    """A reference (N, n) of the given kind; 'valid' is within +/- 3 mm of the neutral point."""
+    good = Y0 + 3.0 * np.tanh(rng_vals[:N * N_OUTPUTS].reshape(N, N_OUTPUTS))
+    if kind == "valid":
+        return good
+    bad = good.copy()
+    if kind in ("nan", "+inf", "outside", "huge"):
+        span = GRU.y_scale[1]
+        bad[2, 1] = {"nan": np.nan, "+inf": np.inf, "outside": GRU.y_offset[1] + 1.5 * span,
+                     "huge": 1e30}[kind]
+        return bad
+    return {"short": good[:-1], "wide": np.c_[good, good[:, :1]], "transposed": good.T,
+            "flat": good.reshape(-1), "scalar": 5.0, "text": "eight"}[kind]
+
+
+STEP_INPUTS = st.tuples(
+    st.sampled_from(("valid",) * 3 + BAD_SENSORS),
+    st.sampled_from(("valid",) * 3 + BAD_REFERENCES),
+    st.lists(st.floats(-1.0, 1.0, allow_nan=False), min_size=N * N_OUTPUTS,
+             max_size=N * N_OUTPUTS),
+)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(st.lists(STEP_INPUTS, min_size=1, max_size=12), st.sampled_from(MODES))
+def test_step_is_safe_and_faults_exactly_on_bad_inputs(sequence, mode):
+    config = ControllerConfig(mode=mode)
+    ctl = Controller(GRU, config)
+    ctl.reset(U0, Y0)
+    u_prev = ctl.u_last.copy()
+    for k, (s_kind, r_kind, vals) in enumerate(sequence):
+        vals = np.asarray(vals)
+        u = ctl.step(sensors_of(s_kind, vals), reference_of(r_kind, vals))
+        where = f"step {k} sensors={s_kind} reference={r_kind} mode={mode}"
+        check_command(u, config, where)
+        expected = "sensors" if s_kind != "valid" else ("reference" if r_kind != "valid"
+                                                        else None)
+        assert ctl.fault == expected, f"{where}: fault {ctl.fault!r}, expected {expected!r}"
+        if expected is not None:
+            assert np.array_equal(u, u_prev), f"{where}: did not hold {u_prev}, sent {u}"
+        assert np.all(np.isfinite(ctl.y_hat)) and np.all(np.isfinite(ctl.U)), where
+        u_prev = u.copy()

@@ -1,0 +1,173 @@
+"""The safeguarded Newton-Raphson step (solver.py, Eq. NR) on problems with known answers."""
+
+import numpy as np
+import pytest
+
+from nlsoft_min.solver import (
+    ALPHAS,
+    TRUST_DAMPING,
+    cholesky_solve,
+    newton_direction,
+    newton_iteration,
+    project,
+)
+
+
+def rel(a, b):
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+@pytest.mark.parametrize("C", [1, 2, 3, 4, 6, 8])
+def test_cholesky_solve_matches_numpy(C):
+    rng = np.random.default_rng(C)
+    for _ in range(20):
+        A = rng.standard_normal((C, C))
+        A = np.dot(A, A.T) + 1e-2 * np.eye(C)  # SPD, condition up to ~1e4
+        g = rng.standard_normal(C)
+        x, x_np = cholesky_solve(A, g), np.linalg.solve(A, g)
+        err = rel(x, x_np)
+        assert err <= 1e-10, f"C={C}: cholesky_solve vs linalg.solve, rel={err:.2e}"
+
+
+def test_cholesky_refuses_indefinite_singular_and_nan():
+    rng = np.random.default_rng(0)
+    Qr, _ = np.linalg.qr(rng.standard_normal((4, 4)))
+    indefinite = Qr @ np.diag([3.0, 1.0, 0.5, -0.1]) @ Qr.T
+    singular = Qr @ np.diag([3.0, 1.0, 0.5, 0.0]) @ Qr.T
+    singular[3, 3] -= 1e-9  # make sure rounding cannot leave a positive last pivot
+    nan = np.eye(4)
+    nan[2, 1] = nan[1, 2] = np.nan
+    g = np.ones(4)
+    for name, A in [("indefinite", indefinite), ("singular", singular), ("nan", nan),
+                    ("zero", np.zeros((4, 4))), ("inf", np.diag([1.0, np.inf, 1.0, -np.inf]))]:
+        assert cholesky_solve(A, g) is None, name
+
+
+def test_newton_direction_is_a_descent_direction_for_indefinite_H():
+    rng = np.random.default_rng(1)
+    worst = -np.inf  # the largest cos(g, d) seen; < 0 means every step descends
+    for trial in range(300):
+        C = int(rng.integers(1, 8))
+        A = rng.standard_normal((C, C))
+        H = A + A.T
+        H[np.diag_indices(C)] *= rng.uniform(0.0, 1.0)  # small diagonals too
+        if trial % 3 == 0:
+            H[np.diag_indices(C)] = 0.0  # e.g. [[0, 1], [1, 0]]
+        g = rng.standard_normal(C)
+        d = newton_direction(H, g)
+        assert d is not None, f"no direction for finite H:\n{H}"
+        worst = max(worst, float(np.dot(g, d) / (np.linalg.norm(g) * np.linalg.norm(d))))
+    assert worst < 0.0, f"g.d >= 0: cos(g, d) = {worst:.3e}"
+    assert newton_direction(np.full((2, 2), np.nan), np.ones(2)) is None
+
+
+def test_newton_direction_is_the_newton_step_for_positive_definite_H():
+    rng = np.random.default_rng(2)
+    A = rng.standard_normal((5, 5))
+    H, g = A @ A.T + np.eye(5), rng.standard_normal(5)
+    err = rel(newton_direction(H, g), -np.linalg.solve(H, g))
+    assert err <= 1e-12, f"undamped step vs -H^-1 g: rel={err:.2e}"
+
+
+class NonConvex:
+    """J(U) = sum_k a_k (w_k . U - c_k)^4 + sum_i b_i cos(f_i U_i + phi_i): coupled quartics
+    (convex) plus cosines (not), with its exact gradient and Hessian."""
+
+    def __init__(self, C, rng):
+        K = C + 1
+        self.a = rng.uniform(0.1, 2.0, K)
+        self.W = rng.standard_normal((K, C))
+        self.c = rng.standard_normal(K)
+        self.b = rng.uniform(0.5, 3.0, C)
+        self.f = rng.uniform(1.0, 4.0, C)
+        self.phi = rng.uniform(0.0, 2.0 * np.pi, C)
+
+    def batch(self, U):  # U (B, C) -> (B,)
+        z = U @ self.W.T - self.c  # (B, K)
+        return np.sum(self.a * z**4, axis=1) + np.sum(self.b * np.cos(self.f * U + self.phi),
+                                                      axis=1)
+
+    def derivatives(self, U):  # U (C,) -> g (C,), H (C, C)
+        z = self.W @ U - self.c
+        g = self.W.T @ (4 * self.a * z**3) - self.b * self.f * np.sin(self.f * U + self.phi)
+        H = (self.W.T * (12 * self.a * z**2)) @ self.W
+        H = H - np.diag(self.b * self.f**2 * np.cos(self.f * U + self.phi))
+        return g, H
+
+
+def run_newton(C, start_seed, iterations=20):
+    """Newton from a random start on a random NonConvex problem in [-1, 1]^C: the list of
+    (U, J, best) after each iteration, and how many Hessians were indefinite."""
+    rng = np.random.default_rng(start_seed)
+    problem = NonConvex(C, rng)
+    lo, hi = -np.ones(C), np.ones(C)
+
+    def evaluate(candidates):
+        return problem.batch(candidates), candidates
+
+    U = rng.uniform(-1.0, 1.0, C)
+    trace, indefinite = [(U, float(problem.batch(U[None])[0]), None)], 0
+    for _ in range(iterations):
+        U, J, _ = trace[-1]
+        g, H = problem.derivatives(U)
+        indefinite += int(np.linalg.eigvalsh(H)[0] < 0)
+        trace.append(newton_iteration(U, J, g, H, evaluate, lo, hi)[:3])
+    return problem, trace, indefinite
+
+
+STARTS = range(8)  # random starts per problem size
+
+
+@pytest.mark.parametrize("C", [2, 3, 4, 5, 6])
+def test_newton_iterations_never_increase_J_and_stay_in_bounds(C):
+    indefinite = 0
+    for start in STARTS:
+        problem, trace, n_indef = run_newton(C, 100 * C + start)
+        indefinite += n_indef
+        for it, ((U, J, _), (U_new, J_new, best)) in enumerate(zip(trace, trace[1:])):
+            assert J_new <= J, f"C={C} start {start} it {it}: J rose {J:.6g} -> {J_new:.6g}"
+            assert np.all(U_new >= -1.0) and np.all(U_new <= 1.0), f"out of bounds: {U_new}"
+            J_check = float(problem.batch(U_new[None])[0])
+            assert abs(J_check - J_new) <= 1e-12 * max(1.0, abs(J_new)), "J_new is not J(U_new)"
+            assert best in (-1,) + tuple(range(len(ALPHAS) + len(TRUST_DAMPING)))
+            if best == -1:
+                assert np.array_equal(U_new, U) and J_new == J
+    assert indefinite > 0, "no indefinite Hessian met: the test would not exercise damping"
+
+
+def test_newton_makes_progress_from_every_start():
+    stuck = []
+    for C in [2, 3, 4, 5, 6]:
+        for start in STARTS:
+            problem, trace, _ = run_newton(C, 100 * C + start)
+            if not trace[-1][1] < trace[0][1]:
+                g = problem.derivatives(trace[-1][0])[0]
+                stuck.append((C, start, f"|g|={np.linalg.norm(g):.1f}"))
+    assert not stuck, f"no decrease in 20 iterations (C, start, final |g|): {stuck}"
+
+
+def test_convex_quadratic_converges_in_one_full_step():
+    rng = np.random.default_rng(3)
+    C = 4
+    A = rng.standard_normal((C, C))
+    A = A @ A.T + np.eye(C)
+    U_star = rng.uniform(-0.5, 0.5, C)
+    bvec = A @ U_star
+
+    def J_of(U):  # (B, C) -> (B,): 0.5 U^T A U - b^T U
+        return 0.5 * np.sum(U * (U @ A), axis=1) - U @ bvec
+
+    U0 = rng.uniform(-1.0, 1.0, C)
+    g, H = A @ U0 - bvec, A
+    U1, J1, best, _ = newton_iteration(U0, float(J_of(U0[None])[0]), g, H,
+                                       lambda cand: (J_of(cand), None), -np.ones(C), np.ones(C))
+    assert best == 0 and ALPHAS[0] == 1.0, f"accepted alpha index {best}"
+    err = np.max(np.abs(U1 - U_star))
+    assert err <= 1e-12, f"U after one step vs the minimiser: max_diff={err:.2e}"
+    assert abs(J1 - J_of(U_star[None])[0]) <= 1e-12
+
+
+def test_project_clips_into_the_box():
+    lo, hi = np.array([-1.0, 0.0]), np.array([1.0, 2.0])
+    U = np.array([[-5.0, 1.0], [0.5, 9.0]])
+    assert np.array_equal(project(U, lo, hi), [[-1.0, 1.0], [0.5, 2.0]])
