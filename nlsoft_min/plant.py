@@ -45,7 +45,7 @@ ANCHOR_MM = np.array([[100.0, 45.0, 90.0], [100.0, -45.0, 90.0]])  # (m, 3)
 ANCHOR_LEN_MM = np.sqrt(np.sum(ANCHOR_MM**2, axis=1))  # (m,)
 K_TENDON_N_MM = 0.60  # tendon plus local mesh compliance, in tension only [N/mm]
 R_SPOOL_MM = 25.0  # servo horn / spool radius [mm]
-THETA_SLACK_RAD = np.deg2rad([-85.0, -70.0])  # servo angle at which a tendon just tightens
+THETA_SLACK_RAD = np.deg2rad([-95.0, -75.0])  # servo angle at which a tendon just tightens
 
 # --- Servos (docs/plant.md, "Servos"): Dynamixel RX-64 ------------------------------
 RX64_RAD_PER_TICK = np.deg2rad(300.0) / 1024  # goal-position resolution [rad]

@@ -44,17 +44,18 @@ PATHS = ("eight", "pringle", "line")
 RAMP_S = 1.0  # [s] raised-cosine ramp of offset and amplitude; a jump would be a step
 
 # The twin has two servos, so its settled positions form a surface, not a volume: over
-# the whole servo range they lie within 0.12 mm of y0 - y0_0 = 1.10 (y2 - y2_0) (a
+# the whole servo range they lie within 0.11 mm of y0 - y0_0 = 1.10 (y2 - y2_0) (a
 # least-squares fit of plant.static_position_mm on a 21 x 21 command grid; the test
 # test_twin_couples_y0_to_y2 re-measures it). Only (y1, y2) can be chosen freely; each
 # offset's y0 is Y0_PER_Y2 times its y2 so that the path's centre lies on that surface.
 Y0_PER_Y2 = 1.10
 
-# Offsets o [mm] from the neutral point (y0, y1, y2). The neutral point sits 1 mm from the
-# edge of the reachable (y1, y2) region, which is a wedge opening towards +y2 (the tendons
-# pull towards +y0, +y2); at y2 = +15 mm it is 20 mm wide. The Line sits 2 mm
-# further right because its diagonal runs parallel to the wedge's right edge.
-EIGHT_OFFSET_MM = (Y0_PER_Y2 * 15.0, 1.0, 15.0)
+# Offsets o [mm] from the neutral point (y0, y1, y2). The neutral point sits 2.7 mm inside
+# the edges of the reachable (y1, y2) region, a wedge opening towards +y2 (the tendons
+# pull towards +y0, +y2); at y2 = +15 mm it is about 22 mm wide. The Eight's y1 offset
+# (1.5 mm) makes its ramp head inwards (tests/test_trajectories.py); the Line sits further
+# right, because its diagonal runs parallel to the wedge's right edge.
+EIGHT_OFFSET_MM = (Y0_PER_Y2 * 15.0, 1.5, 15.0)
 PRINGLE_OFFSET_MM = (Y0_PER_Y2 * 15.0, 1.0, 15.0)
 LINE_OFFSET_MM = (Y0_PER_Y2 * 15.0, 3.0, 15.0)
 
@@ -117,7 +118,7 @@ def _assemble(name, neutral_mm, offset_mm, t, s) -> Path:
     return Path(name, _neutral(neutral_mm) + r * (np.asarray(offset_mm, dtype=float) + s), DT_S)
 
 
-def eight(neutral_mm, seconds=20.0, A=4.0, B=8.0, C=8.0, period_s=400 * DT_S,
+def eight(neutral_mm, seconds=20.0, A=4.0, B=8.0, C=7.0, period_s=400 * DT_S,
           offset_mm=EIGHT_OFFSET_MM) -> Path:
     """The Eight (paper, Sec. "Results"), w = 2 pi / period_s [rad/s]:
 

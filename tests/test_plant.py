@@ -23,6 +23,7 @@ from nlsoft_min.plant import (
     ADC_FULL_SCALE,
     DT_S,
     RX64_RAD_PER_TICK,
+    THETA_SLACK_RAD,
     W_SENSORS,
     PlantParams,
     SoftActuator,
@@ -169,9 +170,11 @@ def test_first_order_lag_and_tick_rounding():
 
 # ----------------------------------------------------------------------------- tendons
 def test_slack_tendon_dead_zone():
+    """Below its slack angle a tendon cannot push: servo 0 moves nothing there."""
     plant = SoftActuator(quiet())
     u1 = np.deg2rad(-50.0)
-    slack = np.deg2rad(np.linspace(-100.0, -90.0, 11))
+    # u_min .. 1 deg below the slack angle (over 3 ticks, so the goal's rounding stays below)
+    slack = np.linspace(np.deg2rad(-100.0), THETA_SLACK_RAD[0] - np.deg2rad(1.0), 11)
     x_slack = plant.static_position_mm(np.c_[slack, np.full_like(slack, u1)])
     spread = np.max(np.abs(x_slack - x_slack[0]))
     assert spread < 1e-6, f"position moved {spread:.3g} mm with tendon 0 slack (limit 1e-6)"

@@ -106,7 +106,7 @@ def small_twin_data():
 def test_training_learns_the_twin(small_twin_data):
     """A short run of both stages reaches sub-millimetre one-step error on held-out data."""
     X, Y, t_index = data.windows(small_twin_data, 2, 2)
-    cfg = TrainConfig(epochs=6, rollout_fresh_steps=12, rollout_held_steps=5, rollout_epochs=2,
+    cfg = TrainConfig(epochs=10, rollout_fresh_steps=12, rollout_held_steps=5, rollout_epochs=2,
                        max_samples_per_epoch=20000)
     model = RecursiveModel("gru", seed=0)
     n_train = int(0.8 * len(X))
