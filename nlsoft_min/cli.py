@@ -15,7 +15,9 @@ import time
 from pathlib import Path
 
 from nlsoft_min import data
+from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
+from nlsoft_min.experiments import plant_params, track
 from nlsoft_min.files import atomic_open
 from nlsoft_min.model import ARCHITECTURES, FLASH_LIMIT_BYTES, describe, load_model, save_model
 from nlsoft_min.train import TrainConfig, evaluate, train
@@ -190,6 +192,21 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_track(args) -> int:
+    _positive("--runs", args.runs)
+    model = load_model(args.weights)
+    params = plant_params(args.plant)
+    config = ControllerConfig(N=args.horizon, mode=args.mode)
+    result = track(model, args.path, args.runs, args.seed, params, config, args.seconds,
+                   log=_log)
+    r = result["rmse_mm"]
+    print(f"{args.path}: RMSE {r['mean']:.3f} +/- {r['std']:.3f} mm over {args.runs} run(s); "
+          f"step {result['step_ms']['median']:.3f} ms median, {result['step_ms']['p99']:.3f} ms "
+          f"p99; faults {result['faults']}")
+    _write_json(args.json, result)
+    return 0
+
+
 def cmd_demo(args) -> int:
     paths = [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
     for p in paths:
@@ -201,8 +218,8 @@ def cmd_demo(args) -> int:
     results = _evaluate_models(paths, dataset)
     _print_evaluation(results, f"shipped models on {len(dataset)} fresh twin samples "
                                f"({len(dataset) * data.DT_S:.0f} s at 120 Hz)")
-    print("(the controller, Step 3 of the paper, is not built yet: this demo evaluates the "
-          "learned models only)")
+    print("(Step 3, the predictive controller, runs (`nlsoft-min track`) but does not track "
+          "yet: see docs/controller.md; this demo evaluates the learned models only)")
     _write_json(args.json, results)
     return 0
 
@@ -251,6 +268,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=DEMO_DATA["seed"])
     p.add_argument("--json")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("track", help="closed loop on the twin: RMSE against a reference path")
+    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"))
+    p.add_argument("--path", default="eight", help="eight, pringle, line or FILE.csv")
+    p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seconds", type=float, default=None, help="path length (default: its own)")
+    p.add_argument("--horizon", type=int, default=ControllerConfig.N, help="N")
+    p.add_argument("--mode", default=ControllerConfig.mode, help="derivative mode")
+    p.add_argument("--plant", action="append", default=[], metavar="KEY=VALUE",
+                   help="twin parameter, e.g. load_g=50 (repeatable)")
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_track)
 
     p = sub.add_parser("demo", help="the main job: evaluate the shipped models on the twin")
     p.add_argument("--json")
