@@ -130,14 +130,14 @@ class Controller:
         l, ref = _as_array(sensors, self.model.dtype), _as_array(reference, self.model.dtype)
         lo_s, hi_s = c.sensor_range
         if l is None or l.size != W_SENSORS or not np.all((l >= lo_s) & (l <= hi_s)):
-            return self._hold("sensors", l)  # NaN fails the range test too
+            return self._hold("sensors")  # NaN fails the range test too
         l = l.reshape(W_SENSORS)
         # (N, n) exactly: a transposed (n, N) array has the right size but scrambled rows.
         if ref is None or ref.shape != (c.N, N_OUTPUTS):
-            return self._hold("reference", l)
+            return self._hold("reference")
         ref = ref.reshape(c.N * N_OUTPUTS)
         if not np.all((ref >= self.ref_lo) & (ref <= self.ref_hi)):
-            return self._hold("reference", l)
+            return self._hold("reference")
         U = np.concatenate([self.U[M_INPUTS:], self.U[-M_INPUTS:]])  # warm start, shifted
         U = project(U, self.lo, self.hi)
         y_next = None
@@ -151,7 +151,7 @@ class Controller:
             y_next = (Yc[best] if best >= 0 else Y[0])[:N_OUTPUTS]
         u = U[:M_INPUTS]
         if not (np.all(np.isfinite(U)) and np.all(np.isfinite(y_next))):
-            return self._hold("solver", l)
+            return self._hold("solver")
         self.U = U
         self.l_last = l
         return self._advance(u.copy(), y_next)
@@ -174,7 +174,7 @@ class Controller:
         self.u_last = u
         return u.copy()
 
-    def _hold(self, fault, l):
+    def _hold(self, fault):
         """Hold the last safe command; keep the estimate running on the last good sensors."""
         self.fault = fault
         self.fault_counts[fault] += 1
