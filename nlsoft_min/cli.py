@@ -17,7 +17,7 @@ from pathlib import Path
 from nlsoft_min import data
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
-from nlsoft_min.experiments import plant_params, track
+from nlsoft_min.experiments import bench, plant_params, track
 from nlsoft_min.files import atomic_open
 from nlsoft_min.model import ARCHITECTURES, FLASH_LIMIT_BYTES, describe, load_model, save_model
 from nlsoft_min.train import TrainConfig, evaluate, train
@@ -207,6 +207,24 @@ def cmd_track(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    _positive("--steps", args.steps)
+    _positive("--horizon", args.horizon)
+    paths = args.weights or [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
+    models = [load_model(p) for p in paths]  # validate every file first
+    rows = [bench(m, args.horizon, args.steps, args.seed, log=_log) for m in models]
+    print(f"median times [ms] on this host, N = {args.horizon}, {args.steps} calls each")
+    print(f"{'model':6}{'predict':>9}{'d1 sten':>9}{'d1 bp':>8}{'d1+d2':>8}{'shared':>8}  "
+          + "  ".join(f"step {m}" for m in rows[0]["step_ms"]))
+    for r in rows:
+        print(f"{r['model']:6}{r['prediction_ms']:9.3f}{r['first_derivative_ms']:9.3f}"
+              f"{r['first_derivative_backprop_ms']:8.3f}{r['first_and_second_ms']:8.3f}"
+              f"{r['both_shared_ms']:8.3f}  "
+              + "  ".join(f"{v:{len('step ' + m)}.3f}" for m, v in r["step_ms"].items()))
+    _write_json(args.json, {"rows": rows})
+    return 0
+
+
 def cmd_demo(args) -> int:
     paths = [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
     for p in paths:
@@ -281,6 +299,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="twin parameter, e.g. load_g=50 (repeatable)")
     p.add_argument("--json")
     p.set_defaults(func=cmd_track)
+
+    p = sub.add_parser("bench", help="time prediction, derivatives and the control step")
+    p.add_argument("--weights", nargs="+", help="weights files (default: the shipped three)")
+    p.add_argument("--horizon", type=int, default=3, help="N (the paper timed N = 3)")
+    p.add_argument("--steps", type=int, default=5000, help="calls per median")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="the main job: evaluate the shipped models on the twin")
     p.add_argument("--json")

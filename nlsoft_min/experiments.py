@@ -1,7 +1,8 @@
-"""Closed-loop experiments on the twin (paper, "Results").
+"""Closed-loop experiments on the twin (paper, "Results", "Microcontroller Considerations").
 
 ``track`` is the paper's path-following experiment: the controller sees only the
 sensors; the RMSE is that of the motion-capture position against the reference.
+``bench`` times the pieces of a control step as the paper did on its ESP32.
 """
 
 from __future__ import annotations
@@ -12,8 +13,10 @@ import time
 import numpy as np
 
 from nlsoft_min.controller import Controller, ControllerConfig
+from nlsoft_min.derivatives import MODES, horizon_derivatives, stencil_jacobians
 from nlsoft_min.errors import InputError
 from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
+from nlsoft_min.predictor import control_selection, predict_horizon
 from nlsoft_min.trajectories import RAMP_S, make
 
 SETTLE_S = 1.0  # [s] at rest at the start pose before the neutral point is measured
@@ -103,3 +106,65 @@ def track(model, path_name: str, runs: int = 1, seed: int = 0, params=None, conf
             "step_ms": {"median": float(np.median(step_ms)),
                         "p99": float(np.percentile(step_ms, 99))},
             "faults": int(faults)}
+
+
+def _median_ms(fn, repeats: int) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls [ms]."""
+    times = np.zeros(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - t0
+    return float(1e3 * np.median(times))
+
+
+def bench(model, N: int = 3, steps: int = 5000, seed: int = 0, sweep=range(1, 11),
+          sweep_steps: int = 500, log=None) -> dict:
+    """The paper's "Microcontroller Considerations" timings, measured on this host [ms].
+
+    Medians over ``steps`` calls, at the twin's start pose: the N-step prediction; the
+    paper's first derivative (Eq. first_derivative1 stencil, then Eq. first_derivative);
+    the same from the backward pass; first and second derivative from one shared set of
+    evaluations along the summed directions; the paper's first plus second derivative
+    (the "stencil" mode); and the full control step in every derivative mode, then
+    against N in ``sweep`` (``sweep_steps`` calls each).
+    """
+    params = PlantParams()
+    obs = SoftActuator(params, seed=seed).reset()
+    l, y0, u0 = obs.sensors, obs.position_mm, params.u_start_rad
+    config = ControllerConfig(N=N)
+    ctl = Controller(model, config)
+    ctl.reset(u0, y0)
+    U, Nc = ctl.U[None, :], config.Nc
+    _, X = predict_horizon(model, U, ctl.u_past, ctl.y_past, l, N, Nc)
+    S = [control_selection(model, j, Nc) for j in range(N)]
+
+    def first_stencil():
+        return [np.dot(t, S[j]) for j, t in enumerate(stencil_jacobians(model, X, config.eps))]
+
+    out = {"model": model.architecture, "n_params": model.n_params, "N": N, "steps": steps,
+           "prediction_ms": _median_ms(
+               lambda: predict_horizon(model, U, ctl.u_past, ctl.y_past, l, N, Nc), steps),
+           "first_derivative_ms": _median_ms(first_stencil, steps),
+           "first_derivative_backprop_ms": _median_ms(
+               lambda: horizon_derivatives(model, X, Nc, "backprop"), steps),
+           "both_shared_ms": _median_ms(
+               lambda: horizon_derivatives(model, X, Nc, "stencil-shared"), steps),
+           "first_and_second_ms": _median_ms(
+               lambda: horizon_derivatives(model, X, Nc, "stencil"), steps),
+           "step_ms": {}, "step_ms_vs_N": {}}
+    for mode in MODES:
+        out["step_ms"][mode] = _step_ms(model, N, mode, l, y0, u0, steps)
+        out["step_ms_vs_N"][mode] = {str(n): _step_ms(model, n, mode, l, y0, u0, sweep_steps)
+                                     for n in sweep}
+        if log:
+            log(f"bench {model.architecture} N={N} {mode}: step {out['step_ms'][mode]:.3f} ms")
+    return out
+
+
+def _step_ms(model, N, mode, l, y0, u0, steps) -> float:
+    """Median time of the full control step holding y0, for horizon N and ``mode``."""
+    ctl = Controller(model, ControllerConfig(N=N, mode=mode))
+    ctl.reset(u0, y0)
+    ref = np.tile(y0, (N, 1))
+    return _median_ms(lambda: ctl.step(l, ref), steps)

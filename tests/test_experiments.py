@@ -53,3 +53,20 @@ def test_track_command_line(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "nlsoft_min", "track", "--plant", "mass=3"],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+
+
+def test_bench_reports_every_piece_and_mode(tmp_path):
+    from nlsoft_min.derivatives import MODES
+    from nlsoft_min.experiments import bench
+
+    r = bench(load_model("weights/gru.json"), N=3, steps=20, sweep=(1, 4), sweep_steps=5)
+    for key in ("prediction_ms", "first_derivative_ms", "first_derivative_backprop_ms",
+                "both_shared_ms", "first_and_second_ms"):
+        assert 0 < r[key] < 1e3, (key, r[key])
+    assert set(r["step_ms"]) == set(MODES) and set(r["step_ms_vs_N"]["chain"]) == {"1", "4"}
+    out = tmp_path / "b.json"
+    cmd = [sys.executable, "-m", "nlsoft_min", "bench", "--weights", "weights/fc.json",
+           "--steps", "10", "--json", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(out.read_text())["rows"][0]["model"] == "fc" and "predict" in res.stdout
