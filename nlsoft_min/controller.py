@@ -29,7 +29,7 @@ from nlsoft_min.cost import CostTerms
 from nlsoft_min.derivatives import EPS_DEFAULT, MODES, horizon_derivatives
 from nlsoft_min.errors import InputError
 from nlsoft_min.model import M_INPUTS, N_OUTPUTS, W_SENSORS
-from nlsoft_min.predictor import predict_horizon
+from nlsoft_min.predictor import control_selections, predict_horizon
 from nlsoft_min.solver import newton_iteration, project
 
 FAULTS = ("sensors", "reference", "solver")
@@ -100,6 +100,7 @@ class Controller:
         # The reference must lie where the model was trained: its output range.
         self.ref_lo = np.tile(model.y_offset - model.y_scale, c.N)  # (N*n,)
         self.ref_hi = np.tile(model.y_offset + model.y_scale, c.N)
+        self.S_list = control_selections(model, c.N, c.Nc)  # dx_j/dU through tau, constant
         self.fault = None
         self.fault_counts = {name: 0 for name in FAULTS}
 
@@ -144,7 +145,7 @@ class Controller:
         for _ in range(c.iterations):
             Y, X = self._predict(U[None, :], l)
             J = self.terms.cost(Y[0], ref, U, self.u_last)
-            D, d2 = horizon_derivatives(self.model, X, c.Nc, c.mode, c.eps)
+            D, d2 = horizon_derivatives(self.model, X, c.Nc, c.mode, c.eps, self.S_list)
             g, H = self.terms.gradient_hessian(Y[0], ref, D, d2, U, self.u_last)
             U, J, best, Yc = newton_iteration(U, J, g, H, self._evaluator(l, ref), self.lo,
                                               self.hi)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from nlsoft_min.model import M_INPUTS, N_OUTPUTS
-from nlsoft_min.predictor import control_selection
+from nlsoft_min.predictor import control_selections
 
 MODES = ("stencil", "stencil-shared", "backprop", "chain")
 EPS_DEFAULT = 1e-2  # stencil step, normalised input units (see the module docstring)
@@ -119,11 +119,17 @@ def _directional(model, X, S_list, eps, Nc):
     return D, d2
 
 
-def horizon_derivatives(model, X, Nc: int, mode: str = "stencil", eps: float = EPS_DEFAULT):
+def horizon_derivatives(model, X, Nc: int, mode: str = "stencil", eps: float = EPS_DEFAULT,
+                        S_list=None):
     """D = d Y_hat / dU (N*n, C) and d2 (N*n, C*C) or None, around the inputs X of one
-    candidate (X[j] is (1, p)); see the module docstring for the modes."""
+    candidate (X[j] is (1, p)); see the module docstring for the modes.
+
+    ``S_list``, the selections S_j of ``control_selections``, depends only on the model
+    and the horizons: a controller builds it once and passes it in every step.
+    """
     n, N = N_OUTPUTS, len(X)
-    S_list = [control_selection(model, j, Nc) for j in range(N)]
+    if S_list is None:
+        S_list = control_selections(model, N, Nc)
     if mode == "stencil-shared":
         return _directional(model, X, S_list, eps, Nc)
     if mode == "stencil":

@@ -16,7 +16,7 @@ from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES, horizon_derivatives, stencil_jacobians
 from nlsoft_min.errors import InputError
 from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
-from nlsoft_min.predictor import control_selection, predict_horizon
+from nlsoft_min.predictor import control_selections, predict_horizon
 from nlsoft_min.trajectories import RAMP_S, make
 
 SETTLE_S = 1.0  # [s] at rest at the start pose before the neutral point is measured
@@ -137,7 +137,7 @@ def bench(model, N: int = 3, steps: int = 5000, seed: int = 0, sweep=range(1, 11
     ctl.reset(u0, y0)
     U, Nc = ctl.U[None, :], config.Nc
     _, X = predict_horizon(model, U, ctl.u_past, ctl.y_past, l, N, Nc)
-    S = [control_selection(model, j, Nc) for j in range(N)]
+    S = control_selections(model, N, Nc)
 
     def first_stencil():
         return [np.dot(t, S[j]) for j, t in enumerate(stencil_jacobians(model, X, config.eps))]
@@ -147,11 +147,11 @@ def bench(model, N: int = 3, steps: int = 5000, seed: int = 0, sweep=range(1, 11
                lambda: predict_horizon(model, U, ctl.u_past, ctl.y_past, l, N, Nc), steps),
            "first_derivative_ms": _median_ms(first_stencil, steps),
            "first_derivative_backprop_ms": _median_ms(
-               lambda: horizon_derivatives(model, X, Nc, "backprop"), steps),
+               lambda: horizon_derivatives(model, X, Nc, "backprop", config.eps, S), steps),
            "both_shared_ms": _median_ms(
-               lambda: horizon_derivatives(model, X, Nc, "stencil-shared"), steps),
+               lambda: horizon_derivatives(model, X, Nc, "stencil-shared", config.eps, S), steps),
            "first_and_second_ms": _median_ms(
-               lambda: horizon_derivatives(model, X, Nc, "stencil"), steps),
+               lambda: horizon_derivatives(model, X, Nc, "stencil", config.eps, S), steps),
            "step_ms": {}, "step_ms_vs_N": {}}
     for mode in MODES:
         out["step_ms"][mode] = _step_ms(model, N, mode, l, y0, u0, steps)

@@ -81,3 +81,8 @@ def control_selection(model, j: int, Nc: int) -> np.ndarray:
             for i in range(m):
                 S[m * k + i, m * c + i] = 1.0
     return S
+
+
+def control_selections(model, N: int, Nc: int):
+    """[S_0, ..., S_{N-1}], each (p, Nc*m): constant for a model and horizons."""
+    return [control_selection(model, j, Nc) for j in range(N)]
