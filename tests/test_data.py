@@ -116,17 +116,22 @@ CSV_CASES = {
 }
 
 
+def assert_load_fails_naming(path, expected):
+    """data.load(path) raises one line naming the file and every part in ``expected``."""
+    with pytest.raises(InputError) as err:
+        data.load(path)
+    message = str(err.value)
+    assert "\n" not in message, message
+    for part in [path.name] + expected:
+        assert part in message, f"{part!r} not in {message!r}"
+
+
 @pytest.mark.parametrize("case", list(CSV_CASES))
 def test_csv_errors_name_file_and_place(tmp_path, case):
     text, expected = CSV_CASES[case]
     path = tmp_path / "bad_input.csv"
     path.write_text(text)
-    with pytest.raises(InputError) as err:
-        data.load(path)
-    message = str(err.value)
-    assert "\n" not in message, message
-    for part in ["bad_input.csv"] + expected:
-        assert part in message, f"{part!r} not in {message!r}"
+    assert_load_fails_naming(path, expected)
 
 
 def test_csv_binary_garbage(tmp_path):
@@ -182,12 +187,7 @@ def test_npz_errors_name_file_and_place(tmp_path, case):
     arrays, expected = NPZ_CASES[case]
     path = tmp_path / "bad_input.npz"
     np.savez(path, **arrays)
-    with pytest.raises(InputError) as err:
-        data.load(path)
-    message = str(err.value)
-    assert "\n" not in message, message
-    for part in ["bad_input.npz"] + expected:
-        assert part in message, f"{part!r} not in {message!r}"
+    assert_load_fails_naming(path, expected)
 
 
 def test_npz_not_a_zip(tmp_path):

@@ -19,6 +19,7 @@ sign over any stencil row, so a failure there says "kink", not "wrong derivative
 
 import numpy as np
 import pytest
+from helpers import random_model
 
 from nlsoft_min.derivatives import (
     EPS_DEFAULT,
@@ -26,7 +27,7 @@ from nlsoft_min.derivatives import (
     backprop_jacobians,
     horizon_derivatives,
 )
-from nlsoft_min.model import ARCHITECTURES, M_INPUTS, N_OUTPUTS, RecursiveModel, load_model
+from nlsoft_min.model import ARCHITECTURES, M_INPUTS, N_OUTPUTS, load_model
 from nlsoft_min.predictor import control_selection, predict_horizon
 
 N = 4  # prediction horizon of these tests
@@ -46,10 +47,7 @@ def make_model(arch, source, smooth=False):
     ``smooth`` turns a random model's ReLU layers into tanh (see the module docstring)."""
     if source == "shipped":
         return load_model(f"weights/{arch}.json")
-    rng = np.random.default_rng(21)
-    model = RecursiveModel(arch, seed=21)
-    model.set_normalisation(rng.normal(size=model.p), rng.uniform(0.5, 2.0, model.p),
-                            rng.normal(size=n), rng.uniform(5.0, 20.0, n))
+    model = random_model(arch, np.random.default_rng(21), 21)
     if smooth:
         for layer in model.layers:
             if getattr(layer, "activation", None) == "relu":

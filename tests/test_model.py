@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers import random_model
 
 from nlsoft_min.errors import InputError
 from nlsoft_min.model import (
@@ -20,11 +21,7 @@ EXPECTED = {"fc": (26, 243), "gru": (21, 468), "lstm": (18, 548)}  # (p, n_param
 
 
 def _model(arch, seed=3):
-    rng = np.random.default_rng(seed)
-    model = RecursiveModel(arch, seed=seed)
-    model.set_normalisation(rng.normal(size=model.p), rng.uniform(0.5, 2.0, model.p),
-                            rng.normal(size=3), rng.uniform(5.0, 20.0, 3))
-    return model
+    return random_model(arch, np.random.default_rng(seed), seed)
 
 
 @pytest.mark.parametrize("arch", list(ARCHITECTURES))

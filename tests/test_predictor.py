@@ -8,13 +8,13 @@ y_hat_{k+i} = the model's prediction for i >= 1, y_past[-i] for i <= 0; l_k held
 
 import numpy as np
 import pytest
+from helpers import random_model
 
 from nlsoft_min.model import (
     ARCHITECTURES,
     M_INPUTS,
     N_OUTPUTS,
     W_SENSORS,
-    RecursiveModel,
     load_model,
 )
 from nlsoft_min.predictor import control_selection, predict_horizon
@@ -60,11 +60,7 @@ def _load(arch, source="shipped"):
     """The shipped weights, or a seeded random model with a random normalisation."""
     if source == "shipped":
         return load_model(f"weights/{arch}.json")
-    rng = np.random.default_rng(11)
-    model = RecursiveModel(arch, seed=11)
-    model.set_normalisation(rng.normal(size=model.p), rng.uniform(0.5, 2.0, model.p),
-                            rng.normal(size=n), rng.uniform(5.0, 20.0, n))
-    return model
+    return random_model(arch, np.random.default_rng(11), 11)
 
 
 @pytest.mark.parametrize("arch", list(ARCHITECTURES))

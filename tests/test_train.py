@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from helpers import random_model
 
 from nlsoft_min import data
 from nlsoft_min.errors import InputError
@@ -20,9 +21,7 @@ from nlsoft_min.train import (
 
 def _problem(arch, K, seed=0, carry=False):
     rng = np.random.default_rng(seed)
-    model = RecursiveModel(arch, seed=seed, carry_state=carry)
-    model.set_normalisation(rng.normal(size=model.p), rng.uniform(0.5, 2.0, model.p),
-                            rng.normal(size=3), rng.uniform(0.5, 2.0, 3))
+    model = random_model(arch, rng, seed, y_scale_mm=(0.5, 2.0), carry_state=carry)
     rows = 12
     X = rng.normal(size=(rows, model.p))
     Y = rng.normal(size=(rows, 3))

@@ -1,0 +1,13 @@
+"""Helpers shared by the test modules (pytest puts tests/ on sys.path)."""
+
+from nlsoft_min.model import N_OUTPUTS, RecursiveModel
+
+
+def random_model(arch, rng, seed, y_scale_mm=(5.0, 20.0), carry_state=False):
+    """A seeded RecursiveModel with a random normalisation drawn from ``rng``: input
+    offsets ~ N(0, 1), input scales ~ U(0.5, 2), output offsets ~ N(0, 1) mm and output
+    scales ~ U(*y_scale_mm) mm."""
+    model = RecursiveModel(arch, seed=seed, carry_state=carry_state)
+    model.set_normalisation(rng.normal(size=model.p), rng.uniform(0.5, 2.0, model.p),
+                            rng.normal(size=N_OUTPUTS), rng.uniform(*y_scale_mm, N_OUTPUTS))
+    return model
