@@ -88,9 +88,9 @@ def _train_config(args) -> TrainConfig:
                        rollout_epochs=args.rollout_epochs, seed=args.seed)
 
 
-def _train_one(name, dataset, args, provenance, out) -> dict:
+def _train_one(name, dataset, args, cfg, provenance, out) -> dict:
     t0 = time.time()
-    model, report = train(name, dataset, args.folds, _train_config(args), log=_log)
+    model, report = train(name, dataset, args.folds, cfg, log=_log)
     report["train_seconds"] = round(time.time() - t0, 1)
     model.provenance = {**provenance, "command": " ".join(["nlsoft-min"] + sys.argv[1:]),
                         **{k: report[k] for k in ("folds", "l2_mm", "rollout_l2_mm",
@@ -106,10 +106,10 @@ def cmd_train(args) -> int:
         raise InputError(f"--model {args.model!r}: unknown model, choose one of "
                          f"{', '.join(ARCHITECTURES)}")
     _check_out(args.out, (".json",))
-    _train_config(args)
+    cfg = _train_config(args)  # checked before the data are read
     dataset = data.load(args.data)
     provenance = {"data": {"file": str(args.data), "samples": len(dataset)}}
-    report = _train_one(args.model, dataset, args, provenance, args.out)
+    report = _train_one(args.model, dataset, args, cfg, provenance, args.out)
     _write_json(args.json, report)
     return 0
 
@@ -118,14 +118,14 @@ def cmd_train_all(args) -> int:
     out_dir = Path(args.out_dir)
     if not out_dir.is_dir():
         raise InputError(f"--out-dir {out_dir}: folder does not exist")
-    _train_config(args)
+    cfg = _train_config(args)
     _positive("--repeats", args.repeats)
     dataset = data.collect(args.repeats, args.data_seed, log=_log)
     provenance = {"data": {"source": "twin", "repeats": args.repeats, "seed": args.data_seed,
                            "samples": len(dataset),
                            "command": f"nlsoft-min collect --repeats {args.repeats} "
                                       f"--seed {args.data_seed}"}}
-    reports = {name: _train_one(name, dataset, args, provenance, out_dir / f"{name}.json")
+    reports = {name: _train_one(name, dataset, args, cfg, provenance, out_dir / f"{name}.json")
                for name in ARCHITECTURES}
     _write_json(args.json, reports)
     print(results_table(reports))

@@ -86,9 +86,9 @@ def rmse_mm(run) -> float:
 def track(model, path_name: str, runs: int = 1, seed: int = 0, params=None, config=None,
           seconds=None, log=None) -> dict:
     """``runs`` closed-loop runs (seeds seed, seed+1, ...): the JSON of ``nlsoft-min track``."""
+    config = config if config is not None else ControllerConfig()
     results, times, faults = [], [], 0
-    u_lo = np.asarray((config or ControllerConfig()).u_min_rad)
-    u_hi = np.asarray((config or ControllerConfig()).u_max_rad)
+    u_lo, u_hi = np.asarray(config.u_min_rad), np.asarray(config.u_max_rad)
     for r in range(runs):
         run = run_path(model, path_name, seed + r, params, config, seconds)
         if not (np.all(np.isfinite(run["u_rad"])) and np.all(run["u_rad"] >= u_lo)
