@@ -112,28 +112,39 @@ def _neutral(neutral_mm) -> np.ndarray:
     return y_0
 
 
-def _assemble(name, neutral_mm, offset_mm, t, s) -> Path:
-    """y = y_0 + r(t) (o + s(t)) for the shape s (T, 3) [mm]."""
+def _assemble(name, neutral_mm, offset_mm, t, s, y0_per_y2) -> Path:
+    """y = y_0 + r(t) (o + s(t)) for the shape s (T, 3) [mm], then y0 put on the surface.
+
+    With y0_per_y2 = None the paper's y0 term stays. Otherwise y0 - y0_0 is replaced by
+    y0_per_y2 (y2 - y2_0): a two-servo plant settles on a surface, and a y0 off it is a
+    target no controller can reach (the paper's rig had the same two servos; the authors'
+    controller weighted y0 by 1e-3, FACTS.md).
+    """
+    y_0 = _neutral(neutral_mm)
     r = ramp(t)[:, None]  # (T, 1)
-    return Path(name, _neutral(neutral_mm) + r * (np.asarray(offset_mm, dtype=float) + s), DT_S)
+    y = y_0 + r * (np.asarray(offset_mm, dtype=float) + s)  # (T, 3)
+    if y0_per_y2 is not None:
+        y[:, 0] = y_0[0] + y0_per_y2 * (y[:, 2] - y_0[2])
+    return Path(name, y, DT_S)
 
 
 def eight(neutral_mm, seconds=20.0, A=4.0, B=8.0, C=7.0, period_s=400 * DT_S,
-          offset_mm=EIGHT_OFFSET_MM) -> Path:
+          offset_mm=EIGHT_OFFSET_MM, y0_per_y2=Y0_PER_Y2) -> Path:
     """The Eight (paper, Sec. "Results"), w = 2 pi / period_s [rad/s]:
 
         s(t) = { A sin^2(w t),  B sin(w t) cos(w t),  C sin(w t) }       # [mm]
         y(t) = y_0 + r(t) (o + s(t))
 
     neutral_mm (3,) y_0 [mm]; seconds run length [s]; A, B, C [mm]; period_s [s] (authors:
-    400 samples); offset_mm (3,) o [mm]. The eight's lobes lie in (y1, y2): B is its width
+    400 samples); offset_mm (3,) o [mm]; y0_per_y2 see ``_assemble`` (None: the paper's
+    y0 = A sin^2). The eight's lobes lie in (y1, y2): B is its width
     (y1 spans +-B/2), C its half-height.
     """
     t = _times(seconds)
     w = 2.0 * np.pi / period_s
     sn, cs = np.sin(w * t), np.cos(w * t)
     s = np.stack([A * sn**2, B * sn * cs, C * sn], axis=1)  # (T, 3)
-    return _assemble("eight", neutral_mm, offset_mm, t, s)
+    return _assemble("eight", neutral_mm, offset_mm, t, s, y0_per_y2)
 
 
 def _saddle(A, B, C, y1, y2):
@@ -142,7 +153,7 @@ def _saddle(A, B, C, y1, y2):
 
 
 def pringle(neutral_mm, seconds=25.0, A=2.0, B=5.0, C=5.0, period_s=1000 * DT_S,
-            offset_mm=PRINGLE_OFFSET_MM) -> Path:
+            offset_mm=PRINGLE_OFFSET_MM, y0_per_y2=Y0_PER_Y2) -> Path:
     """The Pringle (paper, Sec. "Results"), a closed loop on a hyperbolic paraboloid,
     w = 1 / period_s [Hz]:
 
@@ -151,18 +162,19 @@ def pringle(neutral_mm, seconds=25.0, A=2.0, B=5.0, C=5.0, period_s=1000 * DT_S,
         y(t) = y_0 + r(t) (o + s(t))
 
     neutral_mm (3,) y_0 [mm]; seconds run length [s]; A, B, C [mm] (authors: 5 mm);
-    period_s [s] (authors: 1000 samples); offset_mm (3,) o [mm]. With B = C the loop is a
+    period_s [s] (authors: 1000 samples); offset_mm (3,) o [mm]; y0_per_y2 see
+    ``_assemble`` (None keeps the saddle term in y0). With B = C the loop is a
     circle in (y1, y2) and y0 = -A cos(4 pi w t) rises and falls twice per turn.
     """
     t = _times(seconds)
     y1 = B * np.cos(2.0 * np.pi * t / period_s)
     y2 = C * np.sin(2.0 * np.pi * t / period_s)
     s = np.stack([_saddle(A, B, C, y1, y2), y1, y2], axis=1)  # (T, 3)
-    return _assemble("pringle", neutral_mm, offset_mm, t, s)
+    return _assemble("pringle", neutral_mm, offset_mm, t, s, y0_per_y2)
 
 
 def line(neutral_mm, seconds=20.0, A=2.0, B=6.0, C=6.0, period_s=5.0,
-         offset_mm=LINE_OFFSET_MM) -> Path:
+         offset_mm=LINE_OFFSET_MM, y0_per_y2=Y0_PER_Y2) -> Path:
     """The Line (paper, Sec. "Results"), a diagonal in (y1, y2) with a slow chirp,
     w = 1 / period_s [Hz], k = t / DT_S the sample index:
 
@@ -173,14 +185,22 @@ def line(neutral_mm, seconds=20.0, A=2.0, B=6.0, C=6.0, period_s=5.0,
 
     neutral_mm (3,) y_0 [mm]; seconds run length [s]; A, B, C [mm] (authors: 10 mm);
     period_s [s] at the start (the chirp adds 2e-6 k rad per sample, +0.09 Hz after 20 s);
-    offset_mm (3,) o [mm]. y1 / B = y2 / C at every sample; with B = C the y0 term is 0.
+    offset_mm (3,) o [mm]; y0_per_y2 see ``_assemble``. y1 / B = y2 / C at every sample;
+    with B = C the y0 term is 0.
     """
     t = _times(seconds)
     k = np.arange(len(t))  # (T,) sample index
     phi = 2.0 * np.pi * t / period_s + LINE_CHIRP_RAD * k**2
     y1, y2 = B * np.sin(phi), C * np.sin(phi)
     s = np.stack([_saddle(A, B, C, y1, y2), y1, y2], axis=1)  # (T, 3)
-    return _assemble("line", neutral_mm, offset_mm, t, s)
+    return _assemble("line", neutral_mm, offset_mm, t, s, y0_per_y2)
+
+
+def point(neutral_mm, seconds=10.0, offset_mm=EIGHT_OFFSET_MM) -> Path:
+    """Hold a point: y(t) = y_0 + r(t) o, the Eight's centre by default (the paper's
+    disturbance experiment holds a point). Not one of Table 1's PATHS."""
+    t = _times(seconds)
+    return _assemble("point", neutral_mm, offset_mm, t, np.zeros((len(t), 3)), None)
 
 
 _CSV_COLUMNS = ("t", "y0", "y1", "y2")
@@ -238,11 +258,11 @@ def from_csv(path, neutral_mm) -> Path:
     return Path(name, y_0 + y, DT_S)
 
 
-_BUILDERS = {"eight": eight, "pringle": pringle, "line": line}
+_BUILDERS = {"eight": eight, "pringle": pringle, "line": line, "point": point}
 
 
 def make(name_or_file, neutral_mm, seconds=None) -> Path:
-    """The path called name_or_file ("eight", "pringle", "line" or a .csv file).
+    """The path called name_or_file ("eight", "pringle", "line", "point" or a .csv file).
 
     seconds [s]: run length; None keeps the path's default (builders) or the file's own
     length (CSV); for a CSV path a longer run holds its last point, a shorter one cuts it.
@@ -257,4 +277,5 @@ def make(name_or_file, neutral_mm, seconds=None) -> Path:
             return p
         idx = np.minimum(np.arange(len(_times(seconds))), len(p.positions_mm) - 1)  # (T,)
         return Path(p.name, p.positions_mm[idx], p.dt_s)
-    raise InputError(f"unknown path {key!r}: choose one of {', '.join(PATHS)} or a .csv file")
+    raise InputError(f"unknown path {key!r}: choose one of {', '.join(_BUILDERS)} or a .csv "
+                     "file")

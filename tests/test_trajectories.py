@@ -30,7 +30,7 @@ def test_shapes_dt_and_default_lengths(name):
 
 def test_eight_matches_its_equation():
     A, B, C, P = 3.0, 7.0, 9.0, 2.5
-    y, t = _shape(tr.eight(NEUTRAL, A=A, B=B, C=C, period_s=P), tr.EIGHT_OFFSET_MM)
+    y, t = _shape(tr.eight(NEUTRAL, A=A, B=B, C=C, period_s=P, y0_per_y2=None), tr.EIGHT_OFFSET_MM)
     w = 2 * np.pi / P
     want = np.stack([A * np.sin(w * t) ** 2, B * np.sin(w * t) * np.cos(w * t),
                      C * np.sin(w * t)], axis=1)
@@ -39,7 +39,8 @@ def test_eight_matches_its_equation():
 
 def test_pringle_matches_its_equation_and_lies_on_its_saddle():
     A, B, C, P = 2.0, 4.0, 6.0, 5.0
-    y, t = _shape(tr.pringle(NEUTRAL, A=A, B=B, C=C, period_s=P), tr.PRINGLE_OFFSET_MM)
+    path = tr.pringle(NEUTRAL, A=A, B=B, C=C, period_s=P, y0_per_y2=None)
+    y, t = _shape(path, tr.PRINGLE_OFFSET_MM)
     assert np.abs(y[:, 1] - B * np.cos(2 * np.pi * t / P)).max() < 1e-9
     assert np.abs(y[:, 2] - C * np.sin(2 * np.pi * t / P)).max() < 1e-9
     saddle = A * (y[:, 2] ** 2 / B**2 - y[:, 1] ** 2 / C**2)  # of its own y1, y2
@@ -49,7 +50,8 @@ def test_pringle_matches_its_equation_and_lies_on_its_saddle():
 
 def test_line_is_a_line_with_a_chirp():
     A, B, C, P = 2.0, 4.0, 6.0, 5.0
-    y, t = _shape(tr.line(NEUTRAL, seconds=60.0, A=A, B=B, C=C, period_s=P), tr.LINE_OFFSET_MM)
+    path = tr.line(NEUTRAL, seconds=60.0, A=A, B=B, C=C, period_s=P, y0_per_y2=None)
+    y, t = _shape(path, tr.LINE_OFFSET_MM)
     k = t / DT_S
     phi = 2 * np.pi * t / P + 1e-6 * k**2
     assert np.abs(y[:, 1] - B * np.sin(phi)).max() < 1e-9
@@ -165,6 +167,16 @@ def test_default_paths_are_reachable_on_the_twin(twin, name):
     assert m[:RAMP_N].min() >= neutral_margin - 1e-6, f"{name}: ramp margin {m[:RAMP_N].min():.2f}"
     d = np.linalg.norm(y[:, None, 1:] - grid[None, :, 1:], axis=-1).min(1)  # (T,)
     assert d.max() < NEAR_MM, f"{name}: {d.max():.2f} mm from the nearest settled point"
+
+
+@pytest.mark.parametrize("name", tr.PATHS)
+def test_default_paths_lie_on_the_twins_surface_in_y0(twin, name):
+    # y0 as well as (y1, y2): the settled point nearest in (y1, y2) has the path's y0
+    neutral, _, grid = twin
+    y = tr.make(name, neutral).positions_mm[::10] - neutral  # (T/10, 3)
+    nearest = grid[np.argmin(np.linalg.norm(y[:, None, 1:] - grid[None, :, 1:], axis=-1), axis=1)]
+    worst = np.abs(nearest[:, 0] - y[:, 0]).max()
+    assert worst < 1.0, f"{name}: y0 {worst:.2f} mm off the nearest settled point (limit 1)"
 
 
 @pytest.mark.parametrize("offset", [tr.EIGHT_OFFSET_MM, tr.PRINGLE_OFFSET_MM, tr.LINE_OFFSET_MM])
