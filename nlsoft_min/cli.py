@@ -14,7 +14,9 @@ import sys
 import time
 from pathlib import Path
 
-from nlsoft_min import data
+import numpy as np
+
+from nlsoft_min import data, experiments
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
@@ -25,6 +27,8 @@ from nlsoft_min.train import TrainConfig, evaluate, train
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"  # the shipped weights
 SHIPPED_DATA = {"repeats": 40, "seed": 1}  # `nlsoft-min train-all` collects this data set
 DEMO_DATA = {"repeats": 2, "seed": 2026}  # a fresh twin run, unseen in training
+DEMO_RUN = {"weights": "gru", "path": "eight", "seconds": 20.0}  # `nlsoft-min demo`
+TABLE_BEGIN, TABLE_END = "<!-- table1:begin -->", "<!-- table1:end -->"  # docs/results.md
 
 
 class _Parser(argparse.ArgumentParser):
@@ -196,7 +200,7 @@ def cmd_track(args) -> int:
     _positive("--runs", args.runs)
     model = load_model(args.weights)
     params = plant_params(args.plant)
-    config = ControllerConfig(N=args.horizon, mode=args.mode)
+    config = _config(args)
     result = track(model, args.path, args.runs, args.seed, params, config, args.seconds,
                    log=_log)
     r = result["rmse_mm"]
@@ -225,21 +229,172 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def cmd_demo(args) -> int:
-    paths = [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
-    for p in paths:
-        if not p.exists():
-            raise InputError(f"{p}: shipped weights missing (run `nlsoft-min train-all`)")
-    _log(f"demo: collecting a fresh twin run ({DEMO_DATA['repeats']} repeats, "
-         f"seed {DEMO_DATA['seed']}) ...")
-    dataset = data.collect(DEMO_DATA["repeats"], DEMO_DATA["seed"], log=_log)
-    results = _evaluate_models(paths, dataset)
-    _print_evaluation(results, f"shipped models on {len(dataset)} fresh twin samples "
-                               f"({len(dataset) * data.DT_S:.0f} s at 120 Hz)")
-    print("(Step 3, the predictive controller, runs (`nlsoft-min track`) but does not track "
-          "yet: see docs/controller.md; this demo evaluates the learned models only)")
-    _write_json(args.json, results)
+def _shipped(name) -> Path:
+    p = WEIGHTS_DIR / f"{name}.json"
+    if not p.exists():
+        raise InputError(f"{p}: shipped weights missing (run `nlsoft-min train-all`)")
+    return p
+
+
+def _config(args) -> ControllerConfig:
+    return ControllerConfig(N=args.horizon, mode=args.mode)
+
+
+def table_markdown(doc) -> str:
+    """Table 1 as Markdown: the twin's RMSE beside the paper's, for docs/results.md."""
+    lines = [f"| model | params | {' | '.join(p.capitalize() for p in experiments.PATHS)} |",
+             "|---|---|" + "---|" * len(experiments.PATHS)]
+    for row in doc["rows"]:
+        paper = experiments.PAPER_TABLE1.get(row["model"], {})
+        cells = []
+        for path in experiments.PATHS:
+            r = row[path]
+            cell = f"{r['mean']:.2f} ± {r['std']:.2f}"
+            if path in paper:
+                cell += f" (paper {paper[path][0]:.2f} ± {paper[path][1]:.2f})"
+            cells.append(cell)
+        n_paper = f" (paper {paper['n_params']})" if paper else ""
+        lines.append(f"| {row['model']} | {row['n_params']}{n_paper} | {' | '.join(cells)} |")
+    return "\n".join(lines) + "\n"
+
+
+def _read_block_file(path: str) -> str:
+    """The Markdown file ``path``, checked to hold the Table 1 markers once each."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({getattr(e, 'strerror', None) or e})") from None
+    if text.count(TABLE_BEGIN) != 1 or text.count(TABLE_END) != 1:
+        raise InputError(f"{path}: needs one {TABLE_BEGIN} and one {TABLE_END} line")
+    return text
+
+
+def _replace_block(path: str, block: str) -> None:
+    """Put ``block`` between the Table 1 markers of the Markdown file ``path``."""
+    text = _read_block_file(path)
+    head, rest = text.split(TABLE_BEGIN)
+    _, tail = rest.split(TABLE_END)
+    _write_text(path, f"{head}{TABLE_BEGIN}\n{block}{TABLE_END}{tail}")
+
+
+def cmd_table(args) -> int:
+    _positive("--runs", args.runs)
+    if args.markdown:
+        _read_block_file(args.markdown)  # before the long run, not after it
+    models = {name: load_model(_shipped(name)) for name in ARCHITECTURES}
+    doc = experiments.table(models, args.runs, args.seed, _config(args), args.seconds, _log)
+    block = table_markdown(doc)
+    print(f"Table 1 on the twin: RMSE [mm], mean ± std over {args.runs} run(s)")
+    print(block, end="")
+    if args.markdown:
+        _replace_block(args.markdown, block)
+    _write_json(args.json, doc)
     return 0
+
+
+def cmd_robust(args) -> int:
+    _positive("--runs", args.runs)
+    model = load_model(args.weights)
+    doc = experiments.robustness(model, args.path, args.runs, args.seed, _config(args),
+                                 args.seconds, log=_log)
+    n = doc["nominal"]
+    print(f"{args.path}: nominal RMSE {n['mean']:.3f} +/- {n['std']:.3f} mm")
+    for v in doc["variants"]:
+        print(f"  {v['plant']:22} RMSE {v['rmse_mm']['mean']:.3f} +/- {v['rmse_mm']['std']:.3f}"
+              f" mm  ({v['ratio']:.2f} x nominal)")
+    _write_json(args.json, doc)
+    return 0
+
+
+def cmd_disturb(args) -> int:
+    model = load_model(args.weights)
+    doc = experiments.disturb(model, args.seed, _config(args), args.load_g)
+    runs = doc.pop("runs")
+    d, e = doc["y2_deviation_mm"], doc["y2_deviation_em_mm"]
+    print(f"+{args.load_g:g} g over {doc['load_window_s'][0]:g}-{doc['load_window_s'][1]:g} s: "
+          f"y2 deviation {d['closed']:.3f} mm closed loop, {d['open']:.3f} mm open loop, "
+          f"rejection_ratio {_ratio(doc['rejection_ratio'])}; u0 changed by "
+          f"{doc['u0_change_rad']:+.3f} rad")
+    print(f"EM interference over {doc['em_window_s'][0]:g}-{doc['em_window_s'][1]:g} s: y2 "
+          f"deviation {e['closed']:.3f} mm closed loop, {e['open']:.3f} mm open loop; mean "
+          f"sensor change {doc['sensor_change']['em']:.3f}")
+    if args.plot:
+        from nlsoft_min import figures
+        figures.disturbance({"dt_s": runs["closed"]["dt_s"], **doc, **runs}, args.plot)
+    _write_json(args.json, doc)
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from nlsoft_min import figures
+    figures._pyplot()  # fail early, with one line, when matplotlib is missing
+    out = Path(args.out)
+    if not out.is_dir():
+        raise InputError(f"--out {out}: folder does not exist")
+    gru = load_model(_shipped("gru"))
+    written = [figures.hysteresis_loop(out / "hysteresis.png", args.seed)]
+    _log("figures: model predictions on fresh twin data ...")
+    dataset = data.collect(1, DEMO_DATA["seed"])
+    written.append(figures.predictions(gru, dataset, out / "predictions.png"))
+    _log("figures: tracking the eight ...")
+    run = experiments.run_path(gru, "eight", args.seed, None, ControllerConfig(), 20.0)
+    written.append(figures.tracking_3d(run, out / "tracking_eight.png", "GRU, eight"))
+    _log("figures: the disturbance experiment ...")
+    doc = experiments.disturb(gru, args.seed)
+    runs = doc.pop("runs")
+    written.append(figures.disturbance({"dt_s": runs["closed"]["dt_s"], **doc, **runs},
+                                       out / "disturbance.png"))
+    for p in written:
+        print(p)
+    return 0
+
+
+def _ratio(value) -> str:
+    return "n/a (no load)" if value is None else f"{value:.3f}"
+
+
+def cmd_demo(args) -> int:
+    out = Path(args.out)
+    if not out.is_dir():
+        raise InputError(f"--out {out}: folder does not exist")
+    model = load_model(_shipped(DEMO_RUN["weights"]))
+    config = ControllerConfig()
+    _log(f"demo: {DEMO_RUN['weights'].upper()} tracks the {DEMO_RUN['path']} on the twin for "
+         f"{DEMO_RUN['seconds']:g} s ...")
+    run = experiments.run_path(model, DEMO_RUN["path"], args.seed, None, config,
+                               DEMO_RUN["seconds"])
+    rmse = experiments.rmse_mm(run)
+    step_ms = 1e3 * float(np.median(run["step_s"]))
+    print(f"{DEMO_RUN['path']}: RMSE {rmse:.2f} mm (true position against the reference, "
+          f"after the {experiments.RAMP_S:g} s ramp); control step {step_ms:.2f} ms median, "
+          f"{1e3 / step_ms:.0f} Hz possible, {1 / run['dt_s']:.0f} Hz used; faults "
+          f"{run['faults']}")
+    csv_path = out / f"demo_{DEMO_RUN['path']}.csv"
+    _write_text(str(csv_path), run_csv(run))
+    print(f"trajectory: {csv_path}")
+    try:
+        from nlsoft_min import figures
+        png = figures.tracking_3d(run, out / f"demo_{DEMO_RUN['path']}.png",
+                                  f"{DEMO_RUN['weights'].upper()}, {DEMO_RUN['path']}")
+        print(f"3-D plot: {png}")
+    except InputError as e:  # matplotlib is an optional extra
+        print(f"no plot: {e}")
+    _write_json(args.json, {"path": DEMO_RUN["path"], "weights": DEMO_RUN["weights"],
+                            "seconds": DEMO_RUN["seconds"], "rmse_mm": rmse,
+                            "step_ms_median": step_ms, "faults": run["faults"],
+                            "csv": str(csv_path)})
+    return 0
+
+
+def run_csv(run) -> str:
+    """A run as CSV: t [s], reference, true and estimated position [mm], commands [rad]."""
+    cols = ["t", "ref_y0", "ref_y1", "ref_y2", "y0", "y1", "y2", "yhat_y0", "yhat_y1",
+            "yhat_y2", "u0", "u1"]
+    T = len(run["u_rad"])
+    table = np.column_stack([(1 + np.arange(T)) * run["dt_s"], run["reference_mm"],
+                             run["position_mm"], run["y_hat_mm"], run["u_rad"]])
+    body = "\n".join(",".join(f"{v:.6g}" for v in row) for row in table)
+    return ",".join(cols) + "\n" + body + "\n"
 
 
 # ------------------------------------------------------------------------ parser
@@ -308,7 +463,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("demo", help="the main job: evaluate the shipped models on the twin")
+    def controller_options(q):
+        q.add_argument("--horizon", type=int, default=ControllerConfig.N, help="N")
+        q.add_argument("--mode", default=ControllerConfig.mode, help="derivative mode")
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--json")
+
+    p = sub.add_parser("table", help="the paper's Table 1 on the twin: every model, every path")
+    p.add_argument("--runs", type=int, default=10)
+    p.add_argument("--seconds", type=float, default=None, help="path length (default: its own)")
+    p.add_argument("--markdown", help="update the Table 1 block of this Markdown file")
+    controller_options(p)
+    p.set_defaults(func=cmd_table)
+
+    p = sub.add_parser("robust", help="RMSE on a stiffer, softer, loaded and noisier twin")
+    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"))
+    p.add_argument("--path", default="eight")
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--seconds", type=float, default=None)
+    controller_options(p)
+    p.set_defaults(func=cmd_robust)
+
+    p = sub.add_parser("disturb", help="the paper's 137 g load and EM disturbance experiment")
+    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"))
+    p.add_argument("--load-g", type=float, default=experiments.LOAD_G)
+    p.add_argument("--plot", help="write the disturbance figure here (PNG, needs matplotlib)")
+    controller_options(p)
+    p.set_defaults(func=cmd_disturb)
+
+    p = sub.add_parser("figures", help="write the docs' figures (PNG, needs matplotlib)")
+    p.add_argument("--out", default="docs/figures")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_figures)
+
+    p = sub.add_parser("demo", help="the main job: the shipped GRU tracks the Eight on the twin")
+    p.add_argument("--out", default=".", help="folder for demo_eight.csv and demo_eight.png")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json")
     p.set_defaults(func=cmd_demo)
     return parser

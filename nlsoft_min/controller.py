@@ -39,17 +39,23 @@ FAULTS = ("sensors", "reference", "solver")
 class ControllerConfig:
     """Settings of the controller; symbols as in the paper (docs/glossary in docs/)."""
 
-    N: int = 8  # prediction horizon: calls of h per prediction (67 ms at 120 Hz)
+    # Defaults tuned on the twin with the shipped GRU (docs/controller.md, "Tuning").
+    N: int = 12  # prediction horizon: calls of h per prediction (100 ms at 120 Hz, the
+    # twin's step response is 90 % done by then)
     N1: int = 1  # first horizon step in the cost (1-based)
     N2: int | None = None  # last horizon step in the cost; None -> N
     Nc: int = 1  # control horizon: free moves u_k .. u_{k+Nc-1}
     Q: tuple = (1.0, 1.0, 1.0)  # output weights [1/mm^2], diagonal (n,) or full (n, n)
-    Lam: tuple = (0.5, 0.5)  # input-rate weights [1/rad^2], diagonal (m,) or full (m, m)
+    # Input-rate weights [1/rad^2], diagonal (m,) or full (m, m). Large, as the authors'
+    # (Lambda = I against Q = 1e-3 per mm^2): the models' dy/du is 2-4x too small
+    # (docs/controller.md), and a light Lambda turns that into steps into the limits.
+    Lam: tuple = (1000.0, 1000.0)
     s: float = 1e-4  # barrier strength [rad]
     r_rad: tuple | None = None  # barrier width per servo; None -> u_max - u_min
     b_rad: tuple | None = None  # barrier centre per servo; None -> (u_max + u_min) / 2
     eps: float = EPS_DEFAULT  # stencil step, normalised input units
-    mode: str = "stencil"  # derivative mode, one of derivatives.MODES
+    mode: str = "chain"  # derivative mode, one of derivatives.MODES; the paper's
+    # "stencil" is there too, but tracks worse on the twin (docs/results.md)
     iterations: int = 1  # Newton iterations per control step (1 on the rig)
     u_min_rad: tuple = field(default_factory=lambda: tuple(np.deg2rad([-100.0, -100.0])))
     u_max_rad: tuple = field(default_factory=lambda: tuple(np.deg2rad([50.0, 50.0])))

@@ -2,7 +2,9 @@
 
 ``track`` is the paper's path-following experiment: the controller sees only the
 sensors; the RMSE is that of the motion-capture position against the reference.
-``bench`` times the pieces of a control step as the paper did on its ESP32.
+``table`` is the paper's Table 1 (every model on every path), ``robustness`` the same
+path on a changed twin, ``disturb`` the paper's load and electromagnetic disturbance
+experiment, and ``bench`` times the pieces of a control step as the paper did on its ESP32.
 """
 
 from __future__ import annotations
@@ -17,10 +19,31 @@ from nlsoft_min.derivatives import MODES, horizon_derivatives, stencil_jacobians
 from nlsoft_min.errors import InputError
 from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
 from nlsoft_min.predictor import control_selections, predict_horizon
-from nlsoft_min.trajectories import RAMP_S, make
+from nlsoft_min.trajectories import PATHS, RAMP_S, make
 
 SETTLE_S = 1.0  # [s] at rest at the start pose before the neutral point is measured
 NEUTRAL_SAMPLES = 30  # motion-capture samples averaged into the neutral point
+
+# Paper, Table 1: RMSE [mm] mean and std over 10 runs on the rig, and the parameter counts.
+PAPER_TABLE1 = {
+    "fc": {"n_params": 243, "eight": (1.36, 0.21), "pringle": (1.93, 0.48), "line": (2.02, 1.24)},
+    "gru": {"n_params": 435, "eight": (1.29, 0.28), "pringle": (1.56, 0.58), "line": (2.01, 1.19)},
+    "lstm": {"n_params": 570, "eight": (1.42, 0.39), "pringle": (2.35, 0.23),
+             "line": (2.56, 1.44)},
+}
+
+# The robustness variants of the twin (issue: RMSE at most twice the nominal).
+ROBUSTNESS_VARIANTS = ("stiffness_scale=0.85", "stiffness_scale=1.15", "load_g=50",
+                       "sensor_noise=0.02")  # 0.02 = twice PlantParams.sensor_noise
+
+# The disturbance experiment (paper, Fig. disturbance): hold the Eight's centre, hang the
+# load on, take it off, then switch the magnets' electromagnetic interference on and off.
+DISTURB_PATH = "point"
+DISTURB_S = 14.0  # [s] whole run
+LOAD_G = 137.0  # the paper's 100 g of magnets on a 37 g crane
+LOAD_WINDOW_S = (4.0, 8.0)  # [s] load on .. off
+EM_WINDOW_S = (10.0, 12.0)  # [s] interference on .. off
+EM_AMPLITUDE = 0.05  # PlantParams.em_disturbance during the EM window (fraction of full scale)
 
 
 def plant_params(overrides) -> PlantParams:
@@ -44,9 +67,16 @@ def plant_params(overrides) -> PlantParams:
 
 
 def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = None,
-             config: ControllerConfig | None = None, seconds: float | None = None) -> dict:
-    """One closed-loop run; returns the trajectories and per-step timings."""
-    params = params if params is not None else PlantParams()
+             config: ControllerConfig | None = None, seconds: float | None = None,
+             events=(), replay_u=None) -> dict:
+    """One closed-loop run; returns the trajectories and per-step timings.
+
+    events: (t_s, KEY, value) changes of the twin's parameters at time t_s (a load hung
+    on, interference switched on); the caller's params are not changed. replay_u (T, 2):
+    apply these commands open loop instead of the controller's (the controller still
+    runs, so its estimate is recorded).
+    """
+    params = dataclasses.replace(params if params is not None else PlantParams())
     plant = SoftActuator(params, seed=seed)
     ctl = Controller(model, config)
     N = ctl.config.N
@@ -60,20 +90,30 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
     ctl.reset(u_start, neutral)
     path = make(path_name, neutral, seconds)
     T = len(path.positions_mm) - 1
+    at_step = {}
+    for t_s, key, value in events:
+        at_step.setdefault(int(round(t_s / DT_S)), []).append((key, value))
     y = np.zeros((T, 3))
     y_hat = np.zeros((T, 3))
     u = np.zeros((T, 2))
+    sensors = np.zeros((T, len(obs.sensors)))
     step_s = np.zeros(T)
     faults = 0
     for k in range(T):
+        for key, value in at_step.get(k, ()):
+            setattr(params, key, value)  # step() reads the parameters afresh
         t0 = time.perf_counter()
         u[k] = ctl.step(obs.sensors, path.window(k, N))
         step_s[k] = time.perf_counter() - t0
         faults += ctl.fault is not None
+        if replay_u is not None:
+            u[k] = replay_u[k]
+        sensors[k] = obs.sensors
         obs = plant.step(u[k])
         y[k], y_hat[k] = obs.position_mm, ctl.y_hat
     return {"reference_mm": path.positions_mm[1:T + 1], "position_mm": y, "y_hat_mm": y_hat,
-            "u_rad": u, "step_s": step_s, "faults": faults, "dt_s": path.dt_s}
+            "u_rad": u, "sensors": sensors, "step_s": step_s, "faults": faults,
+            "dt_s": path.dt_s}
 
 
 def rmse_mm(run) -> float:
@@ -88,12 +128,9 @@ def track(model, path_name: str, runs: int = 1, seed: int = 0, params=None, conf
     """``runs`` closed-loop runs (seeds seed, seed+1, ...): the JSON of ``nlsoft-min track``."""
     config = config if config is not None else ControllerConfig()
     results, times, faults = [], [], 0
-    u_lo, u_hi = np.asarray(config.u_min_rad), np.asarray(config.u_max_rad)
     for r in range(runs):
         run = run_path(model, path_name, seed + r, params, config, seconds)
-        if not (np.all(np.isfinite(run["u_rad"])) and np.all(run["u_rad"] >= u_lo)
-                and np.all(run["u_rad"] <= u_hi)):
-            raise RuntimeError("controller emitted a NaN or out-of-limit command")
+        _check_commands(run, config)
         results.append(rmse_mm(run))
         times.append(run["step_s"])
         faults += run["faults"]
@@ -106,6 +143,97 @@ def track(model, path_name: str, runs: int = 1, seed: int = 0, params=None, conf
             "step_ms": {"median": float(np.median(step_ms)),
                         "p99": float(np.percentile(step_ms, 99))},
             "faults": int(faults)}
+
+
+def table(models: dict, runs: int = 10, seed: int = 0, config=None, seconds=None,
+          log=None) -> dict:
+    """The paper's Table 1 on the twin: RMSE mean and std over ``runs`` runs per model and path.
+
+    models: {name: RecursiveModel}. Returns {"rows": [{"model", "n_params", "eight":
+    {"mean", "std", "runs"}, "pringle": ..., "line": ...}], "paper": PAPER_TABLE1, ...}.
+    """
+    rows = []
+    for name, model in models.items():
+        row = {"model": name, "n_params": model.n_params}
+        for path in PATHS:
+            result = track(model, path, runs, seed, None, config, seconds, log)
+            row[path] = result["rmse_mm"]
+            row[path]["step_ms_median"] = result["step_ms"]["median"]
+            row[path]["faults"] = result["faults"]
+        rows.append(row)
+    return {"rows": rows, "runs": runs, "seed": seed, "paper": PAPER_TABLE1}
+
+
+def robustness(model, path_name: str = "eight", runs: int = 3, seed: int = 0, config=None,
+               seconds=None, variants=ROBUSTNESS_VARIANTS, log=None) -> dict:
+    """RMSE on the nominal twin and on each changed twin (``KEY=VALUE``), with the ratio."""
+    nominal = track(model, path_name, runs, seed, None, config, seconds, log)
+    out = {"path": path_name, "runs": runs, "nominal": nominal["rmse_mm"], "variants": []}
+    for item in variants:
+        result = track(model, path_name, runs, seed, plant_params([item]), config, seconds, log)
+        out["variants"].append({"plant": item, "rmse_mm": result["rmse_mm"],
+                                "ratio": result["rmse_mm"]["mean"] / nominal["rmse_mm"]["mean"],
+                                "faults": result["faults"]})
+    return out
+
+
+def _window(run, window_s):
+    """Sample indices of the time window (a, b) [s] of a run."""
+    a, b = (int(round(t / run["dt_s"])) for t in window_s)
+    return slice(a, min(b, len(run["u_rad"])))
+
+
+def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=None) -> dict:
+    """The paper's disturbance experiment on the twin, with its open-loop comparison.
+
+    Three runs from the same seed (so the same noise): the controller undisturbed; the
+    controller with the load hung on over LOAD_WINDOW_S and the EM interference over
+    EM_WINDOW_S; and the undisturbed run's commands replayed open loop on the disturbed
+    twin. A deviation is the mean |y2 - y2 undisturbed| [mm] over a window;
+    rejection_ratio = closed-loop / open-loop deviation over the load window.
+    """
+    if not (np.isfinite(load_g) and load_g >= 0):
+        raise InputError(f"load_g {load_g!r}: must be a finite mass >= 0 [g]")
+    events = [(LOAD_WINDOW_S[0], "load_g", load_g), (LOAD_WINDOW_S[1], "load_g", 0.0),
+              (EM_WINDOW_S[0], "em_disturbance", EM_AMPLITUDE),
+              (EM_WINDOW_S[1], "em_disturbance", 0.0)]
+    base = run_path(model, DISTURB_PATH, seed, params, config, DISTURB_S)
+    closed = run_path(model, DISTURB_PATH, seed, params, config, DISTURB_S, events)
+    open_ = run_path(model, DISTURB_PATH, seed, params, config, DISTURB_S, events,
+                     replay_u=base["u_rad"])
+    for run in (base, closed, open_):
+        _check_commands(run, config if config is not None else ControllerConfig())
+
+    def deviation(run, window_s):
+        w = _window(run, window_s)
+        return float(np.mean(np.abs(run["position_mm"][w, 2] - base["position_mm"][w, 2])))
+
+    load, em = _window(base, LOAD_WINDOW_S), _window(base, EM_WINDOW_S)
+    closed_mm, open_mm = deviation(closed, LOAD_WINDOW_S), deviation(open_, LOAD_WINDOW_S)
+    return {
+        "path": DISTURB_PATH, "load_g": load_g, "seed": seed,
+        "load_window_s": list(LOAD_WINDOW_S), "em_window_s": list(EM_WINDOW_S),
+        "em_amplitude": EM_AMPLITUDE,
+        "y2_deviation_mm": {"closed": closed_mm, "open": open_mm},
+        "rejection_ratio": closed_mm / open_mm if open_mm > 0 else None,  # None: no load
+        "y2_deviation_em_mm": {"closed": deviation(closed, EM_WINDOW_S),
+                               "open": deviation(open_, EM_WINDOW_S)},
+        "u0_change_rad": float(np.mean(closed["u_rad"][load, 0] - base["u_rad"][load, 0])),
+        "sensor_change": {"load": float(np.mean(np.abs(closed["sensors"][load]
+                                                       - base["sensors"][load]))),
+                          "em": float(np.mean(np.abs(closed["sensors"][em]
+                                                     - base["sensors"][em])))},
+        "faults": int(closed["faults"]),
+        "runs": {"undisturbed": base, "closed": closed, "open": open_},
+    }
+
+
+def _check_commands(run, config) -> None:
+    """Raise if a run holds a NaN or a command outside the controller's limits."""
+    u = run["u_rad"]
+    if not (np.all(np.isfinite(u)) and np.all(u >= np.asarray(config.u_min_rad))
+            and np.all(u <= np.asarray(config.u_max_rad))):
+        raise RuntimeError("controller emitted a NaN or out-of-limit command")
 
 
 def _median_ms(fn, repeats: int) -> float:

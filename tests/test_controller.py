@@ -108,7 +108,7 @@ def test_reset_refuses_non_finite_start():
 
 
 # ---------------------------------------------------------------- arbitrary inputs
-CONFIG = ControllerConfig()  # N = 8
+CONFIG = ControllerConfig()  # the defaults (N = 12)
 N = CONFIG.N
 BAD_SENSORS = ("nan", "+inf", "-inf", "huge", "negative", "above", "short", "long", "empty",
                "text", "none")

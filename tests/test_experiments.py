@@ -70,3 +70,115 @@ def test_bench_reports_every_piece_and_mode(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert json.loads(out.read_text())["rows"][0]["model"] == "fc" and "predict" in res.stdout
+
+
+# ---------------------------------------------------------------- table, robust, disturb, demo
+def test_table_rows_and_markdown(tmp_path):
+    from nlsoft_min.cli import TABLE_BEGIN, TABLE_END, _replace_block, table_markdown
+    from nlsoft_min.experiments import PAPER_TABLE1, table
+    models = {name: load_model(f"weights/{name}.json") for name in ("fc", "gru")}
+    doc = table(models, runs=1, seed=2, seconds=1.5)
+    assert [r["model"] for r in doc["rows"]] == ["fc", "gru"]
+    for row in doc["rows"]:
+        assert row["n_params"] == models[row["model"]].n_params
+        for path in ("eight", "pringle", "line"):
+            assert row[path]["runs"] and row[path]["mean"] == pytest.approx(row[path]["runs"][0])
+            assert row[path]["std"] == 0.0 and row[path]["faults"] == 0
+    # the same seed and config give the same RMSE as track()
+    again = track(models["gru"], "pringle", runs=1, seed=2, seconds=1.5)["rmse_mm"]["mean"]
+    assert doc["rows"][1]["pringle"]["mean"] == pytest.approx(again, rel=1e-12)
+    block = table_markdown(doc)
+    assert f"(paper {PAPER_TABLE1['gru']['eight'][0]:.2f}" in block and block.count("\n") == 4
+    md = tmp_path / "r.md"
+    md.write_text(f"# R\n{TABLE_BEGIN}\nold\n{TABLE_END}\ntail\n")
+    _replace_block(str(md), block)
+    assert md.read_text() == f"# R\n{TABLE_BEGIN}\n{block}{TABLE_END}\ntail\n"
+    bad = tmp_path / "nomarkers.md"
+    bad.write_text("# no markers\n")
+    with pytest.raises(InputError, match="nomarkers.md"):
+        _replace_block(str(bad), block)
+    assert bad.read_text() == "# no markers\n"
+
+
+def test_robustness_ratios():
+    from nlsoft_min.experiments import robustness
+    model = load_model("weights/gru.json")
+    doc = robustness(model, "line", runs=1, seed=0, seconds=1.5,
+                     variants=("load_g=50", "stiffness_scale=1.15"))
+    assert [v["plant"] for v in doc["variants"]] == ["load_g=50", "stiffness_scale=1.15"]
+    for v in doc["variants"]:
+        assert v["ratio"] == pytest.approx(v["rmse_mm"]["mean"] / doc["nominal"]["mean"])
+    # a changed twin changes the run: the load variant differs from the nominal
+    assert doc["variants"][0]["rmse_mm"]["mean"] != doc["nominal"]["mean"]
+
+
+def test_disturb_compares_closed_and_open_loop():
+    from nlsoft_min.experiments import EM_WINDOW_S, LOAD_WINDOW_S, disturb
+    model = load_model("weights/gru.json")
+    doc = disturb(model, seed=0)
+    runs = doc["runs"]
+    base, closed, open_ = runs["undisturbed"], runs["closed"], runs["open"]
+    a, b = (int(round(t * 120)) for t in LOAD_WINDOW_S)
+    # before the load every run is the same run (same seed, same commands)
+    assert np.array_equal(open_["position_mm"][:a], base["position_mm"][:a])
+    assert np.array_equal(closed["position_mm"][:a], base["position_mm"][:a])
+    assert np.array_equal(open_["u_rad"], base["u_rad"])  # replayed open loop
+    # the load pulls the open-loop end effector down by millimetres
+    dy2 = open_["position_mm"][a:b, 2] - base["position_mm"][a:b, 2]
+    assert dy2.mean() < -1.0 and doc["y2_deviation_mm"]["open"] == pytest.approx(np.abs(dy2).mean())
+    d = doc["y2_deviation_mm"]
+    assert doc["rejection_ratio"] == pytest.approx(d["closed"] / d["open"])
+    assert doc["faults"] == 0
+    none = disturb(model, seed=0, load_g=0.0)
+    assert none["rejection_ratio"] is None and none["y2_deviation_mm"]["open"] == 0.0
+    # without the load the open-loop run moves exactly as the undisturbed one, and only the
+    # EM channels read differently, only inside the EM window
+    c, e = (int(round(t * 120)) for t in EM_WINDOW_S)
+    o, u = none["runs"]["open"], none["runs"]["undisturbed"]
+    assert np.array_equal(o["position_mm"], u["position_mm"])
+    diff = np.abs(o["sensors"] - u["sensors"])  # (T, 11)
+    assert diff[:c].max() == 0.0 and diff[e + 1:].max() == 0.0
+    assert diff[c + 1:e, :7].max() == 0.0 and diff[c + 1:e, 7:].mean(axis=0).min() > 0.01
+    with pytest.raises(InputError, match="load_g"):
+        disturb(model, load_g=-5.0)
+
+
+def test_demo_command_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "nlsoft_min", "demo", "--out", str(tmp_path),
+                        "--json", str(tmp_path / "d.json")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "d.json").read_text())
+    assert doc["path"] == "eight" and doc["seconds"] == 20.0 and doc["faults"] == 0
+    assert f"RMSE {doc['rmse_mm']:.2f} mm" in r.stdout and " Hz" in r.stdout
+    rows = (tmp_path / "demo_eight.csv").read_text().splitlines()
+    assert rows[0].split(",")[:4] == ["t", "ref_y0", "ref_y1", "ref_y2"]
+    assert len(rows) == 1 + 20 * 120 - 1
+    u = np.array([[float(v) for v in row.split(",")[-2:]] for row in rows[1:]])
+    cfg = ControllerConfig()
+    assert np.all(u >= np.asarray(cfg.u_min_rad)) and np.all(u <= np.asarray(cfg.u_max_rad))
+    bad = subprocess.run([sys.executable, "-m", "nlsoft_min", "demo", "--out",
+                          str(tmp_path / "missing")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "missing" in bad.stderr
+
+
+def test_table_disturb_robust_command_lines(tmp_path):
+    md = tmp_path / "results.md"
+    md.write_text("# no markers\n")
+    r = subprocess.run([sys.executable, "-m", "nlsoft_min", "table", "--markdown", str(md)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "results.md" in r.stderr and md.read_text() == "# no markers\n"
+    out = tmp_path / "d.json"
+    r = subprocess.run([sys.executable, "-m", "nlsoft_min", "disturb", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert "rejection_ratio" in doc and f"{doc['rejection_ratio']:.3f}" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "nlsoft_min", "disturb", "--load-g", "-1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = subprocess.run([sys.executable, "-m", "nlsoft_min", "robust", "--runs", "0"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--runs" in r.stderr
