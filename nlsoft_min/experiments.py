@@ -74,7 +74,9 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
     events: (t_s, KEY, value) changes of the twin's parameters at time t_s (a load hung
     on, interference switched on); the caller's params are not changed. replay_u (T, 2):
     apply these commands open loop instead of the controller's (the controller still
-    runs, so its estimate is recorded).
+    runs, so its estimate is recorded). Row k of the result: u_rad and sensors are those
+    of sample k (the command computed from those sensors); position_mm, y_hat_mm and
+    reference_mm are those of sample k+1, the sample that command acts on.
     """
     params = dataclasses.replace(params if params is not None else PlantParams())
     plant = SoftActuator(params, seed=seed)
