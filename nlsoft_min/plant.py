@@ -28,7 +28,7 @@ G_MM_S2 = 9810.0  # gravity [mm/s^2]; it acts along -y2
 
 # --- Mesh mechanics (docs/plant.md, "Mesh") ----------------------------------------
 M_EE_KG = 0.08  # effective moving mass of the mesh at the end effector [kg]
-K_MESH_N_MM = np.array([0.05, 0.05, 0.05])  # small-strain stiffness per axis [N/mm]
+K_MESH_N_MM = np.array([0.05, 0.15, 0.05])  # small-strain stiffness per axis [N/mm]
 X_HARDEN_MM = 35.0  # |x| at which the mesh's secant stiffness has doubled [mm]
 C_MESH_N_S_MM = np.array([2.0e-3, 2.0e-3, 2.0e-3])  # linear damping per axis [N s/mm]
 V_DAMP_MM_S = 200.0  # speed at which the (secant) damping has doubled, quadratic drag [mm/s]
@@ -41,7 +41,7 @@ TAU_CREEP_S = np.array([2.0, 15.0])  # Maxwell-branch relaxation times [s]
 # --- Tendons (docs/plant.md, "Tendons") -------------------------------------------
 # Pulley anchors relative to the end effector's unloaded rest point [mm]: above and in
 # front of the mesh, one to each side, so the two tendons span y0, y1 and y2.
-ANCHOR_MM = np.array([[100.0, 45.0, 90.0], [100.0, -45.0, 90.0]])  # (m, 3)
+ANCHOR_MM = np.array([[100.0, 99.0, 90.0], [100.0, -99.0, 90.0]])  # (m, 3)
 ANCHOR_LEN_MM = np.sqrt(np.sum(ANCHOR_MM**2, axis=1))  # (m,)
 K_TENDON_N_MM = 0.60  # tendon plus local mesh compliance, in tension only [N/mm]
 R_SPOOL_MM = 25.0  # servo horn / spool radius [mm]
