@@ -61,6 +61,9 @@ STAGE3_RAMP_SHARE = 0.3  # share of segments that ramp to their level instead of
 STAGE3_NEAR_START_SHARE = 0.5  # share of levels drawn near the start pose (FACTS.md:
 # a full-range random excitation put only 3 % of samples within 0.3 rad of it)
 STAGE3_NEAR_START_RAD = 0.3  # [rad] half-width of the box around the start pose
+STAGE3_AT_START_SHARE = 0.2  # share of levels exactly at the start pose: every closed-loop
+# run starts at rest there, and without such rests the models learned a drift of 1-3 mm
+# per 100 ms at rest at the start pose (docs/controller.md)
 
 
 def _samples(duration_s: float, dt_s: float) -> int:
@@ -143,10 +146,11 @@ def stage3_steps(
     """Stage 3: random levels held for random times, some ramped, then a ramp to start.
 
     Each segment draws a hold time in STAGE3_HOLD_S, a level (with probability
-    STAGE3_NEAR_START_SHARE within STAGE3_NEAR_START_RAD of the start pose, otherwise
-    uniform over the limits) and whether it ramps linearly to the level over its hold time
-    (STAGE3_RAMP_SHARE) or steps to it. Segments start from the start pose and are cut at
-    STAGE3_S; a STAGE3_RETURN_S ramp then brings the servos back to the start pose.
+    STAGE3_AT_START_SHARE the start pose itself, with probability STAGE3_NEAR_START_SHARE
+    within STAGE3_NEAR_START_RAD of it, otherwise uniform over the limits) and whether it
+    ramps linearly to the level over its hold time (STAGE3_RAMP_SHARE) or steps to it.
+    Segments start from the start pose and are cut at STAGE3_S; a STAGE3_RETURN_S ramp
+    then brings the servos back to the start pose.
     Returns ((STAGE3_S + STAGE3_RETURN_S) / dt_s, 2) commands [rad].
     """
     u_min, u_max, u_start = _check_limits(u_min_rad, u_max_rad, u_start_rad)
@@ -156,7 +160,10 @@ def stage3_steps(
     segments, n_done, level = [], 0, u_start
     while n_done < n3:  # one pass per segment (~20), not per sample
         n_hold = max(1, _samples(rng.uniform(*STAGE3_HOLD_S), dt_s))
-        if rng.random() < STAGE3_NEAR_START_SHARE:
+        draw = rng.random()
+        if draw < STAGE3_AT_START_SHARE:
+            target = u_start  # (2,)
+        elif draw < STAGE3_AT_START_SHARE + STAGE3_NEAR_START_SHARE:
             target = rng.uniform(near_lo, near_hi)  # (2,)
         else:
             target = rng.uniform(u_min, u_max)  # (2,)
