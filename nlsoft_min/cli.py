@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,10 @@ from nlsoft_min.train import TrainConfig, evaluate, train
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"  # the shipped weights
 SHIPPED_DATA = {"repeats": 40, "seed": 1}  # `nlsoft-min train-all` collects this data set
+# Training seeds of the shipped weights. GRUs trained with seeds 0 and 1 sent servo 1 into
+# its slack range in the first Newton steps on the Eight and stayed stuck there; seed 2's
+# tracked (docs/results.md). The seed is the only difference.
+SHIPPED_SEEDS = {"fc": 0, "gru": 2, "lstm": 0}
 DEMO_DATA = {"repeats": 2, "seed": 2026}  # a fresh twin run, unseen in training
 DEMO_RUN = {"weights": "gru", "path": "eight", "seconds": 20.0}  # `nlsoft-min demo`
 TABLE_BEGIN, TABLE_END = "<!-- table1:begin -->", "<!-- table1:end -->"  # docs/results.md
@@ -89,7 +94,8 @@ def _train_config(args) -> TrainConfig:
                              "(off) or more")
     return TrainConfig(epochs=args.epochs, rollout_fresh_steps=args.rollout_fresh_steps,
                        rollout_held_steps=args.rollout_held_steps,
-                       rollout_epochs=args.rollout_epochs, seed=args.seed)
+                       rollout_epochs=args.rollout_epochs,
+                       seed=TrainConfig.seed if args.seed is None else args.seed)
 
 
 def _train_one(name, dataset, args, cfg, provenance, out) -> dict:
@@ -124,13 +130,20 @@ def cmd_train_all(args) -> int:
         raise InputError(f"--out-dir {out_dir}: folder does not exist")
     cfg = _train_config(args)
     _positive("--repeats", args.repeats)
+    names = args.models or list(ARCHITECTURES)
+    for name in names:
+        if name not in ARCHITECTURES:
+            raise InputError(f"--models {name!r}: choose from {', '.join(ARCHITECTURES)}")
     dataset = data.collect(args.repeats, args.data_seed, log=_log)
     provenance = {"data": {"source": "twin", "repeats": args.repeats, "seed": args.data_seed,
                            "samples": len(dataset),
                            "command": f"nlsoft-min collect --repeats {args.repeats} "
                                       f"--seed {args.data_seed}"}}
-    reports = {name: _train_one(name, dataset, args, cfg, provenance, out_dir / f"{name}.json")
-               for name in ARCHITECTURES}
+    reports = {}
+    for name in names:
+        seed = SHIPPED_SEEDS[name] if args.seed is None else args.seed
+        reports[name] = _train_one(name, dataset, args, replace(cfg, seed=seed), provenance,
+                                   out_dir / f"{name}.json")
     _write_json(args.json, reports)
     print(results_table(reports))
     return 0
@@ -393,7 +406,10 @@ def run_csv(run) -> str:
     T = len(run["u_rad"])
     table = np.column_stack([(1 + np.arange(T)) * run["dt_s"], run["reference_mm"],
                              run["position_mm"], run["y_hat_mm"], run["u_rad"]])
-    body = "\n".join(",".join(f"{v:.6g}" for v in row) for row in table)
+    # Commands at full precision (repr), so a replay sends exactly what was sent; the
+    # rest to 6 significant digits (micrometres, microseconds).
+    body = "\n".join(",".join([f"{v:.6g}" for v in row[:-2]] + [repr(float(v)) for v in row[-2:]])
+                     for row in table)
     return ",".join(cols) + "\n" + body + "\n"
 
 
@@ -417,7 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--rollout-held-steps", type=int, default=TrainConfig.rollout_held_steps,
                        help="K of the fine-tuning rollouts with sensors held (0: off)")
         q.add_argument("--rollout-epochs", type=int, default=TrainConfig.rollout_epochs)
-        q.add_argument("--seed", type=int, default=0, help="initialisation and shuffling seed")
+        q.add_argument("--seed", type=int, default=None,
+                       help="initialisation and shuffling seed (train: 0; train-all: "
+                            f"{SHIPPED_SEEDS} unless given)")
         q.add_argument("--json", help="write the report as JSON here ('-': stdout)")
 
     p = sub.add_parser("train", help="train one model on a CSV/NPZ log (10-fold report)")
@@ -430,6 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train-all", help="collect the shipped data set and train fc, gru, lstm")
     p.add_argument("--repeats", type=int, default=SHIPPED_DATA["repeats"])
     p.add_argument("--data-seed", type=int, default=SHIPPED_DATA["seed"])
+    p.add_argument("--models", nargs="+", help="only these of fc, gru, lstm (default: all)")
     p.add_argument("--out-dir", default=str(WEIGHTS_DIR))
     train_options(p)
     p.set_defaults(func=cmd_train_all)

@@ -130,3 +130,13 @@ def test_bad_values_and_arguments(tmp_path):
                        "many")
     assert_clean_error(run("frobnicate"), "frobnicate")
     assert not (tmp_path / "a.csv").exists()
+    assert_clean_error(run("train-all", "--models", "rnn", "--out-dir", tmp_path), "rnn")
+    assert not any(tmp_path.iterdir())
+
+
+def test_train_all_seeds_are_the_shipped_ones():
+    from nlsoft_min.cli import SHIPPED_SEEDS, WEIGHTS_DIR
+    from nlsoft_min.model import load_model
+    for name, seed in SHIPPED_SEEDS.items():
+        model = load_model(WEIGHTS_DIR / f"{name}.json")
+        assert model.provenance["config"]["seed"] == seed, name
