@@ -47,7 +47,7 @@ class ControllerConfig:
     Nc: int = 1  # control horizon: free moves u_k .. u_{k+Nc-1}
     Q: tuple = (1.0, 1.0, 1.0)  # output weights [1/mm^2], diagonal (n,) or full (n, n)
     # Input-rate weights [1/rad^2], diagonal (m,) or full (m, m). Large, as the authors'
-    # (Lambda = I against Q = 1e-3 per mm^2): the models' dy/du is 2-4x too small
+    # (Lambda = I against Q = 1e-3 per mm^2): the models' dy/du is too small
     # (docs/controller.md), and a light Lambda turns that into steps into the limits.
     Lam: tuple = (1000.0, 1000.0)
     s: float = 1e-4  # barrier strength [rad]
