@@ -50,7 +50,10 @@ class ControllerConfig:
     # (Lambda = I against Q = 1e-3 per mm^2): the models' dy/du is too small
     # (docs/controller.md), and a light Lambda turns that into steps into the limits.
     Lam: tuple = (1000.0, 1000.0)
-    s: float = 1e-4  # barrier strength [rad]
+    # Barrier strength [rad]. Strong enough to pull the commands towards the middle of
+    # the range, away from the slack ranges at its low ends: with 1e-4 the GRU's first
+    # Newton steps ran into them in half the runs (docs/controller.md).
+    s: float = 3.0
     r_rad: tuple | None = None  # barrier width per servo; None -> u_max - u_min
     b_rad: tuple | None = None  # barrier centre per servo; None -> (u_max + u_min) / 2
     eps: float = EPS_DEFAULT  # stencil step, normalised input units
