@@ -322,7 +322,10 @@ def cmd_robust(args) -> int:
 def cmd_disturb(args) -> int:
     model = load_model(args.weights)
     doc = experiments.disturb(model, args.seed, _config(args), args.load_g)
-    runs = doc.pop("runs")
+    if args.plot:
+        from nlsoft_min import figures
+        figures.disturbance(doc, args.plot)
+    del doc["runs"]  # the trajectories stay out of the JSON
     d, e = doc["y2_deviation_mm"], doc["y2_deviation_em_mm"]
     print(f"+{args.load_g:g} g over {doc['load_window_s'][0]:g}-{doc['load_window_s'][1]:g} s: "
           f"y2 deviation {d['closed']:.3f} mm closed loop, {d['open']:.3f} mm open loop, "
@@ -331,9 +334,6 @@ def cmd_disturb(args) -> int:
     print(f"EM interference over {doc['em_window_s'][0]:g}-{doc['em_window_s'][1]:g} s: y2 "
           f"deviation {e['closed']:.3f} mm closed loop, {e['open']:.3f} mm open loop; mean "
           f"sensor change {doc['sensor_change']['em']:.3f}")
-    if args.plot:
-        from nlsoft_min import figures
-        figures.disturbance({"dt_s": runs["closed"]["dt_s"], **doc, **runs}, args.plot)
     _write_json(args.json, doc)
     return 0
 
@@ -350,12 +350,10 @@ def cmd_figures(args) -> int:
     dataset = data.collect(1, DEMO_DATA["seed"])
     written.append(figures.predictions(gru, dataset, out / "predictions.png"))
     _log("figures: tracking the eight ...")
-    run = experiments.run_path(gru, "eight", args.seed, None, ControllerConfig(), 20.0)
+    run = experiments.run_path(gru, "eight", args.seed, None, None, 20.0)
     written.append(figures.tracking_3d(run, out / "tracking_eight.png", "GRU, eight"))
     _log("figures: the disturbance experiment ...")
-    doc = experiments.disturb(gru, args.seed)
-    runs = doc.pop("runs")
-    written.append(figures.disturbance({"dt_s": runs["closed"]["dt_s"], **doc, **runs},
+    written.append(figures.disturbance(experiments.disturb(gru, args.seed),
                                        out / "disturbance.png"))
     for p in written:
         print(p)
@@ -371,10 +369,9 @@ def cmd_demo(args) -> int:
     if not out.is_dir():
         raise InputError(f"--out {out}: folder does not exist")
     model = load_model(_shipped(DEMO_RUN["weights"]))
-    config = ControllerConfig()
     _log(f"demo: {DEMO_RUN['weights'].upper()} tracks the {DEMO_RUN['path']} on the twin for "
          f"{DEMO_RUN['seconds']:g} s ...")
-    run = experiments.run_path(model, DEMO_RUN["path"], args.seed, None, config,
+    run = experiments.run_path(model, DEMO_RUN["path"], args.seed, None, None,
                                DEMO_RUN["seconds"])
     rmse = experiments.rmse_mm(run)
     step_ms = 1e3 * float(np.median(run["step_s"]))
@@ -461,17 +458,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json")
     p.set_defaults(func=cmd_evaluate)
 
+    def controller_options(q):
+        q.add_argument("--horizon", type=int, default=ControllerConfig.N, help="N")
+        q.add_argument("--mode", default=ControllerConfig.mode, help="derivative mode")
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--json")
+
     p = sub.add_parser("track", help="closed loop on the twin: RMSE against a reference path")
     p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"))
     p.add_argument("--path", default="eight", help="eight, pringle, line or FILE.csv")
     p.add_argument("--runs", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seconds", type=float, default=None, help="path length (default: its own)")
-    p.add_argument("--horizon", type=int, default=ControllerConfig.N, help="N")
-    p.add_argument("--mode", default=ControllerConfig.mode, help="derivative mode")
     p.add_argument("--plant", action="append", default=[], metavar="KEY=VALUE",
                    help="twin parameter, e.g. load_g=50 (repeatable)")
-    p.add_argument("--json")
+    controller_options(p)
     p.set_defaults(func=cmd_track)
 
     p = sub.add_parser("bench", help="time prediction, derivatives and the control step")
@@ -481,12 +481,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
-
-    def controller_options(q):
-        q.add_argument("--horizon", type=int, default=ControllerConfig.N, help="N")
-        q.add_argument("--mode", default=ControllerConfig.mode, help="derivative mode")
-        q.add_argument("--seed", type=int, default=0)
-        q.add_argument("--json")
 
     p = sub.add_parser("table", help="the paper's Table 1 on the twin: every model, every path")
     p.add_argument("--runs", type=int, default=10)

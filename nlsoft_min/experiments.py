@@ -73,8 +73,8 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
 
     events: (t_s, KEY, value) changes of the twin's parameters at time t_s (a load hung
     on, interference switched on); the caller's params are not changed. replay_u (T, 2):
-    apply these commands open loop instead of the controller's (the controller still
-    runs, so its estimate is recorded). Row k of the result: u_rad and sensors are those
+    apply these commands open loop; no controller runs, so y_hat_mm and step_s are NaN.
+    Row k of the result: u_rad and sensors are those
     of sample k (the command computed from those sensors); position_mm, y_hat_mm and
     reference_mm are those of sample k+1, the sample that command acts on.
     """
@@ -101,18 +101,22 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
     sensors = np.zeros((T, len(obs.sensors)))
     step_s = np.zeros(T)
     faults = 0
+    if replay_u is not None:
+        y_hat[:], step_s[:] = np.nan, np.nan
     for k in range(T):
         for key, value in at_step.get(k, ()):
             setattr(params, key, value)  # step() reads the parameters afresh
-        t0 = time.perf_counter()
-        u[k] = ctl.step(obs.sensors, path.window(k, N))
-        step_s[k] = time.perf_counter() - t0
-        faults += ctl.fault is not None
-        if replay_u is not None:
+        if replay_u is None:
+            t0 = time.perf_counter()
+            u[k] = ctl.step(obs.sensors, path.window(k, N))
+            step_s[k] = time.perf_counter() - t0
+            faults += ctl.fault is not None
+            y_hat[k] = ctl.y_hat  # the estimate of y_{k+1}
+        else:
             u[k] = replay_u[k]
         sensors[k] = obs.sensors
         obs = plant.step(u[k])
-        y[k], y_hat[k] = obs.position_mm, ctl.y_hat
+        y[k] = obs.position_mm
     return {"reference_mm": path.positions_mm[1:T + 1], "position_mm": y, "y_hat_mm": y_hat,
             "u_rad": u, "sensors": sensors, "step_s": step_s, "faults": faults,
             "dt_s": path.dt_s}
@@ -196,6 +200,7 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
     """
     if not (np.isfinite(load_g) and load_g >= 0):
         raise InputError(f"load_g {load_g!r}: must be a finite mass >= 0 [g]")
+    config = config if config is not None else ControllerConfig()
     events = [(LOAD_WINDOW_S[0], "load_g", load_g), (LOAD_WINDOW_S[1], "load_g", 0.0),
               (EM_WINDOW_S[0], "em_disturbance", EM_AMPLITUDE),
               (EM_WINDOW_S[1], "em_disturbance", 0.0)]
@@ -204,7 +209,7 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
     open_ = run_path(model, DISTURB_PATH, seed, params, config, DISTURB_S, events,
                      replay_u=base["u_rad"])
     for run in (base, closed, open_):
-        _check_commands(run, config if config is not None else ControllerConfig())
+        _check_commands(run, config)
 
     def deviation(run, window_s):
         w = _window(run, window_s)

@@ -89,35 +89,38 @@ def disturbance(result: dict, path_png: str | os.PathLike) -> Path:
     Row k of every run is drawn at t = k dt_s [s].
 
     Args:
-        result: {"dt_s": sample period [s], "load_window_s": (start, stop) [s],
-            "em_window_s": (start, stop) [s], "closed", "open", "undisturbed": run dicts},
-            each run with "reference_mm" (T, 3), "position_mm" (T, 3) [mm], "u_rad" (T, 2)
+        result: what ``experiments.disturb`` returns: "load_window_s" and "em_window_s"
+            (start, stop) [s], and "runs" {"closed", "open", "undisturbed"}, each run with
+            "dt_s" [s], "reference_mm" (T, 3), "position_mm" (T, 3) [mm], "u_rad" (T, 2)
             [rad] and "sensors" (T, 11) [normalised].
         path_png: the PNG to write.
     """
     plt = _pyplot()
-    closed, opened, undisturbed = result["closed"], result["open"], result["undisturbed"]
-    dt_s = float(result["dt_s"])
+    runs = result["runs"]
+    closed, opened, undisturbed = runs["closed"], runs["open"], runs["undisturbed"]
+    dt_s = float(closed["dt_s"])
 
     def time_s(a):
         return np.arange(len(a)) * dt_s  # (T,)
 
-    fig, (ax_y, ax_u, ax_l) = plt.subplots(3, 1, sharex=True, figsize=SIZE_STACK_IN)
-    ref = np.asarray(closed["reference_mm"], float)[:, 2]
-    ax_y.plot(time_s(ref), ref, "k--", lw=1.0, label="reference")
-    y_closed = np.asarray(closed["position_mm"], float)[:, 2]
-    ax_y.plot(time_s(y_closed), y_closed, "C0-", lw=1.2, label="closed loop")
-    y_open = np.asarray(opened["position_mm"], float)[:, 2]
-    ax_y.plot(time_s(y_open), y_open, "C3-", lw=1.0, label="open loop")
-    ax_y.set_ylabel("y2 [mm]")
-    ax_y.set_title("(a) end-effector height", loc="left", fontsize="medium")
+    def panel(ax, lines, ylabel, title):
+        """lines: [(values (T,), style, line width, label)]."""
+        for values, style, lw, label in lines:
+            ax.plot(time_s(values), values, style, lw=lw, label=label)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, loc="left", fontsize="medium")
 
-    u_closed = np.asarray(closed["u_rad"], float)[:, 0]
-    ax_u.plot(time_s(u_closed), u_closed, "C0-", lw=1.2, label="closed loop")
-    u_free = np.asarray(undisturbed["u_rad"], float)[:, 0]
-    ax_u.plot(time_s(u_free), u_free, "C7--", lw=1.0, label="undisturbed")
-    ax_u.set_ylabel("u0 [rad]")
-    ax_u.set_title("(b) servo 0 command", loc="left", fontsize="medium")
+    def column(run, key, j):
+        return np.asarray(run[key], float)[:, j]  # (T,)
+
+    fig, (ax_y, ax_u, ax_l) = plt.subplots(3, 1, sharex=True, figsize=SIZE_STACK_IN)
+    panel(ax_y, [(column(closed, "reference_mm", 2), "k--", 1.0, "reference"),
+                 (column(closed, "position_mm", 2), "C0-", 1.2, "closed loop"),
+                 (column(opened, "position_mm", 2), "C3-", 1.0, "open loop")],
+          "y2 [mm]", "(a) end-effector height")
+    panel(ax_u, [(column(closed, "u_rad", 0), "C0-", 1.2, "closed loop"),
+                 (column(undisturbed, "u_rad", 0), "C7--", 1.0, "undisturbed")],
+          "u0 [rad]", "(b) servo 0 command")
 
     sensors = np.asarray(closed["sensors"], float)  # (T, 11)
     colours = plt.get_cmap("viridis")(np.linspace(0.0, 1.0, sensors.shape[1]))

@@ -59,14 +59,15 @@ def twin_dataset():
 
 
 def synthetic_result(run):
-    """A disturbance ``result`` from one closed-loop run: the open loop replays the
+    """A disturbance ``result`` (the shape ``experiments.disturb`` returns) from one
+    closed-loop run: the open loop replays the
     command, the undisturbed command is the run's own, sensors are seeded noise."""
     rng = np.random.default_rng(0)
     T = len(run["u_rad"])
     closed = dict(run, sensors=rng.uniform(0.2, 0.8, (T, 11)))
     opened = dict(run, position_mm=run["position_mm"] + rng.normal(0.0, 2.0, (T, 3)))
-    return {"dt_s": run["dt_s"], "load_window_s": (0.5, 1.0), "em_window_s": (1.2, 1.6),
-            "closed": closed, "open": opened, "undisturbed": run}
+    return {"load_window_s": (0.5, 1.0), "em_window_s": (1.2, 1.6),
+            "runs": {"closed": closed, "open": opened, "undisturbed": run}}
 
 
 def test_tracking_3d_writes_a_png(run, tmp_path):
