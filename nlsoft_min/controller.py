@@ -33,6 +33,10 @@ from nlsoft_min.predictor import control_selections, predict_horizon
 from nlsoft_min.solver import newton_iteration, project
 
 FAULTS = ("sensors", "reference", "solver")
+# Share of the barrier width that commands keep clear of its poles: 0.015 deg of the
+# RX-64's 150 deg, far below its 0.29 deg step, and wide enough that float32 still
+# resolves the barrier there (at 1e-6 its round-off moved J by ~1, a tie of the solver).
+POLE_MARGIN = 1e-4
 
 
 @dataclass
@@ -76,7 +80,7 @@ class ControllerConfig:
             raise InputError(f"derivative mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if self.iterations < 1 or self.s <= 0 or self.eps <= 0:
             raise InputError("iterations >= 1, s > 0 and eps > 0 are required")
-        lo, hi = np.asarray(self.u_min_rad, float), np.asarray(self.u_max_rad, float)
+        lo, hi = np.array(self.u_min_rad, dtype=float), np.array(self.u_max_rad, dtype=float)
         if lo.shape != (M_INPUTS,) or hi.shape != (M_INPUTS,) or np.any(lo >= hi):
             raise InputError(f"servo limits must be {M_INPUTS} pairs with u_min < u_max")
         if self.r_rad is None:
@@ -85,8 +89,8 @@ class ControllerConfig:
             self.b_rad = tuple(0.5 * (hi + lo))
 
     def matrix(self, value, size):
-        arr = np.asarray(value, float)
-        return np.diag(arr) if arr.ndim == 1 else arr.reshape(size, size)
+        arr = np.array(value, dtype=float)
+        return np.diag(arr) if arr.ndim == 1 else arr.reshape((size, size))
 
 
 class Controller:
@@ -101,14 +105,14 @@ class Controller:
         self.terms = CostTerms(c.matrix(c.Q, N_OUTPUTS), c.matrix(c.Lam, M_INPUTS), c.N, c.N1,
                                c.N2, c.Nc, c.s, c.r_rad, c.b_rad, dt)
         # Every candidate stays a hair inside the barrier's poles and the servo limits.
-        inner = 1e-6 * (self.terms.hi - self.terms.lo)
-        lim_lo = np.tile(np.asarray(c.u_min_rad, dt), c.Nc)
-        lim_hi = np.tile(np.asarray(c.u_max_rad, dt), c.Nc)
+        inner = POLE_MARGIN * (self.terms.hi - self.terms.lo)
+        lim_lo = np.concatenate((np.array(c.u_min_rad, dtype=dt),) * c.Nc)
+        lim_hi = np.concatenate((np.array(c.u_max_rad, dtype=dt),) * c.Nc)
         self.lo = np.maximum(self.terms.lo + inner, lim_lo)  # (C,)
         self.hi = np.minimum(self.terms.hi - inner, lim_hi)  # (C,)
         # The reference must lie where the model was trained: its output range.
-        self.ref_lo = np.tile(model.y_offset - model.y_scale, c.N)  # (N*n,)
-        self.ref_hi = np.tile(model.y_offset + model.y_scale, c.N)
+        self.ref_lo = np.concatenate((model.y_offset - model.y_scale,) * c.N)  # (N*n,)
+        self.ref_hi = np.concatenate((model.y_offset + model.y_scale,) * c.N)
         self.S_list = control_selections(model, c.N, c.Nc)  # dx_j/dU through tau, constant
         self.fault = None
         self.fault_counts = {name: 0 for name in FAULTS}
@@ -116,17 +120,17 @@ class Controller:
     def reset(self, u0_rad, y0_mm):
         """Start at rest: tau filled with u0, alpha with the known position y0."""
         c, m = self.config, self.model
-        u0, y0 = np.asarray(u0_rad, m.dtype), np.asarray(y0_mm, m.dtype)
-        if u0.shape != (M_INPUTS,) or y0.shape != (N_OUTPUTS,) or not (
-                np.all(np.isfinite(u0)) and np.all(np.isfinite(y0))):
+        u0, y0 = _as_array(u0_rad, m.dtype), _as_array(y0_mm, m.dtype)
+        if (u0 is None or y0 is None or u0.shape != (M_INPUTS,) or y0.shape != (N_OUTPUTS,)
+                or not (np.all(np.isfinite(u0)) and np.all(np.isfinite(y0)))):
             raise InputError(f"reset needs finite u0_rad ({M_INPUTS},) and y0_mm "
                              f"({N_OUTPUTS},), got {u0!r} and {y0!r}")
         u0 = project(u0, self.lo[:M_INPUTS], self.hi[:M_INPUTS])
         self.u_last = u0.copy()  # (m,) the last command sent
-        self.u_past = np.tile(u0, (max(m.n_d - 1, 1), 1))  # (n_d-1, m) u_{k-1}, ...
-        self.y_past = np.tile(y0, (m.d_d, 1))
+        self.u_past = np.zeros((max(m.n_d - 1, 1), M_INPUTS), dtype=m.dtype) + u0  # (n_d-1, m)
+        self.y_past = np.zeros((m.d_d, N_OUTPUTS), dtype=m.dtype) + y0  # (d_d, n)
         self.y_hat = self.y_past[0].copy()  # (n,) the current estimate y_hat_k
-        self.U = np.tile(u0, c.Nc)  # (C,) the solution, warm start of the next step
+        self.U = np.concatenate((u0,) * c.Nc)  # (C,) the solution, warm start of the next step
         self.l_last = None
         self.fault = None
         self.fault_counts = {name: 0 for name in FAULTS}
@@ -139,20 +143,22 @@ class Controller:
         self.fault = None
         l, ref = _as_array(sensors, self.model.dtype), _as_array(reference, self.model.dtype)
         lo_s, hi_s = c.sensor_range
-        if l is None or l.size != W_SENSORS or not np.all((l >= lo_s) & (l <= hi_s)):
+        if l is None or l.size != W_SENSORS or not (np.all(l >= lo_s) and np.all(l <= hi_s)):
             return self._hold("sensors")  # NaN fails the range test too
-        l = l.reshape(W_SENSORS)
+        l = l.reshape((W_SENSORS,))
         # (N, n) exactly: a transposed (n, N) array has the right size but scrambled rows.
         if ref is None or ref.shape != (c.N, N_OUTPUTS):
             return self._hold("reference")
-        ref = ref.reshape(c.N * N_OUTPUTS)
-        if not np.all((ref >= self.ref_lo) & (ref <= self.ref_hi)):
+        ref = ref.reshape((c.N * N_OUTPUTS,))
+        if not (np.all(ref >= self.ref_lo) and np.all(ref <= self.ref_hi)):
             return self._hold("reference")
-        U = np.concatenate([self.U[M_INPUTS:], self.U[-M_INPUTS:]])  # warm start, shifted
+        U = self.U.copy()  # warm start: the last solution shifted by one move
+        for i in range(U.shape[0] - M_INPUTS):
+            U[i] = self.U[i + M_INPUTS]
         U = project(U, self.lo, self.hi)
         y_next = None
         for _ in range(c.iterations):
-            Y, X = self._predict(U[None, :], l)
+            Y, X = self._predict(U.reshape((1, U.shape[0])), l)
             J = self.terms.cost(Y[0], ref, U, self.u_last)
             D, d2 = horizon_derivatives(self.model, X, c.Nc, c.mode, c.eps, self.S_list)
             g, H = self.terms.gradient_hessian(Y[0], ref, D, d2, U, self.u_last)
@@ -178,8 +184,12 @@ class Controller:
 
     def _advance(self, u, y_next):
         """Shift tau and alpha: u_k in, y_hat_{k+1} in; return u_k."""
-        self.u_past = np.concatenate([u[None, :], self.u_past[:-1]])
-        self.y_past = np.concatenate([y_next[None, :], self.y_past[:-1]])
+        for i in range(self.u_past.shape[0] - 1, 0, -1):
+            self.u_past[i] = self.u_past[i - 1]
+        self.u_past[0] = u
+        for i in range(self.y_past.shape[0] - 1, 0, -1):
+            self.y_past[i] = self.y_past[i - 1]
+        self.y_past[0] = y_next
         self.y_hat = y_next
         self.u_last = u
         return u.copy()
@@ -191,12 +201,12 @@ class Controller:
         u = self.u_last.copy()
         y_next = self.y_hat
         if self.l_last is not None:
-            U = np.tile(u, self.config.Nc)[None, :]
+            U = np.concatenate((u,) * self.config.Nc).reshape((1, self.U.shape[0]))
             Y, _ = predict_horizon(self.model, U, self.u_past, self.y_past, self.l_last, 1,
                                    self.config.Nc)
             if np.all(np.isfinite(Y)):
                 y_next = Y[0, :N_OUTPUTS]
-        self.U = np.tile(u, self.config.Nc)
+        self.U = np.concatenate((u,) * self.config.Nc)
         return self._advance(u, y_next)
 
 
@@ -204,6 +214,6 @@ def _as_array(value, dtype):
     """``value`` as an array of ``dtype``, or None if it is not numbers (strings, ragged
     lists, objects): the controller then faults instead of raising."""
     try:
-        return np.asarray(value, dtype)
+        return np.array(value, dtype=dtype)
     except (TypeError, ValueError, OverflowError):
         return None

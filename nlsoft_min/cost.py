@@ -32,22 +32,22 @@ class CostTerms:
                  dtype=np.float64):
         n, m = Q.shape[0], Lam.shape[0]
         C = Nc * m
-        self.Qbig = np.zeros((N * n, N * n), dtype)  # (N*n, N*n)
+        self.Qbig = np.zeros((N * n, N * n), dtype=dtype)  # (N*n, N*n)
         for j in range(N1 - 1, N2):  # horizon steps N1..N2 (1-based)
             self.Qbig[n * j:n * (j + 1), n * j:n * (j + 1)] = Q
-        self.Lbig = np.zeros((C, C), dtype)  # (C, C)
+        self.Lbig = np.zeros((C, C), dtype=dtype)  # (C, C)
         for j in range(Nc):
             self.Lbig[m * j:m * (j + 1), m * j:m * (j + 1)] = Lam
         self.M = np.eye(C, dtype=dtype)  # (C, C) dU = M U - E u_prev
         for j in range(1, Nc):
             for i in range(m):
                 self.M[m * j + i, m * (j - 1) + i] = -1.0
-        self.E = np.zeros((C, m), dtype)  # (C, m)
+        self.E = np.zeros((C, m), dtype=dtype)  # (C, m)
         self.E[:m] = np.eye(m)
         self.MtLM2 = 2.0 * np.dot(self.M.T, np.dot(self.Lbig, self.M))  # (C, C) constant
         self.s = s
-        r = np.tile(np.asarray(r_rad, dtype), Nc)  # (C,)
-        b = np.tile(np.asarray(b_rad, dtype), Nc)  # (C,)
+        r = np.concatenate((np.array(r_rad, dtype=dtype),) * Nc)  # (C,)
+        b = np.concatenate((np.array(b_rad, dtype=dtype),) * Nc)  # (C,)
         self.lo, self.hi = b - 0.5 * r, b + 0.5 * r  # (C,) the barrier's poles
         self.barrier_zero = 4.0 * s / r  # (C,)
 
@@ -84,7 +84,7 @@ class CostTerms:
         H = 2.0 * np.dot(D.T, np.dot(self.Qbig, D)) + self.MtLM2
         if d2 is not None:
             C = U.shape[0]
-            H = H - 2.0 * np.dot(Qe, d2).reshape((C, C))
+            H = H - 2.0 * np.dot(d2.T, Qe).reshape((C, C))
         H = H + np.diag(2.0 * self.s / (lower * lower * lower)
                         + 2.0 * self.s / (upper * upper * upper))  # diagonal only
         return g, H

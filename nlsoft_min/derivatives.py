@@ -43,9 +43,10 @@ def stencil_jacobians(model, X, eps):
     """Theta_j^T (n, p) for each call, Eq. (first_derivative1), in one batch of N*2p rows."""
     N, p = len(X), model.p
     h = eps * model.x_scale  # (p,) raw step per input
-    rows = np.zeros((N * 2 * p, p), model.dtype)  # (2pN, p)
+    rows = np.zeros((N * 2 * p, p), dtype=model.dtype)  # (2pN, p)
+    ones = np.ones((2 * p, 1), dtype=model.dtype)  # (2p, 1)
     for j in range(N):
-        base = np.repeat(X[j], 2 * p, axis=0)  # (2p, p)
+        base = np.dot(ones, X[j])  # (2p, p) x_j in every row (exact: 1.0 * x)
         base[:p] += np.diag(h)  # x + eps I
         base[p:] -= np.diag(h)  # x - eps I
         rows[2 * p * j:2 * p * (j + 1)] = base
@@ -54,16 +55,20 @@ def stencil_jacobians(model, X, eps):
     for j in range(N):
         gp = g[2 * p * j:2 * p * j + p]  # (p, n)
         gm = g[2 * p * j + p:2 * p * (j + 1)]
-        out.append(((gp - gm) / (2.0 * h[:, None])).T)  # (n, p)
+        out.append((gp - gm).T / (2.0 * h))  # (n, p)
     return out
 
 
 def backprop_jacobians(model, X):
     """dh/dx (n, p) for each call from the backward pass: N*n rows, one pass each way."""
-    N, n = len(X), N_OUTPUTS
-    rows = np.repeat(np.concatenate(X, axis=0), n, axis=0)  # (N*n, p), each x_j n times
+    N, n, p = len(X), N_OUTPUTS, model.p
+    ones = np.ones((n, 1), dtype=model.dtype)  # (n, 1)
+    rows = np.zeros((N * n, p), dtype=model.dtype)  # (N*n, p), each x_j n times
+    seed = np.zeros((N * n, n), dtype=model.dtype)  # (N*n, n): unit output a times y_scale
+    for j in range(N):
+        rows[n * j:n * (j + 1)] = np.dot(ones, X[j])
+        seed[n * j:n * (j + 1)] = np.diag(model.y_scale)
     _, _, caches = model.forward_normalised(model.normalise(rows))
-    seed = np.tile(np.diag(model.y_scale), (N, 1))  # (N*n, n): unit output a times y_scale
     dx_n, _, _ = model.backward_normalised(seed, caches, need_grads=False)
     dx = dx_n / model.x_scale  # (N*n, p) raw-input Jacobian rows
     return [dx[n * j:n * (j + 1)] for j in range(N)]
@@ -79,10 +84,12 @@ def _directional(model, X, S_list, eps, Nc):
     Returns (D (N*n, C), d2 (N*n, C*C)).
     """
     m, n, N, C = M_INPUTS, N_OUTPUTS, len(X), Nc * M_INPUTS
-    h = eps * model.x_scale[:m][np.arange(C) % m]  # (C,) raw step of U_c
+    h = np.zeros(C, dtype=model.dtype)  # (C,) raw step of U_c
+    for c in range(C):
+        h[c] = eps * model.x_scale[c % m]
     pairs = [(a, b) for a in range(C) for b in range(a + 1, C)]
     per_call = 1 + 2 * C + 4 * len(pairs)
-    rows = np.zeros((N * per_call, model.p), model.dtype)
+    rows = np.zeros((N * per_call, model.p), dtype=model.dtype)
     for j in range(N):
         d = S_list[j] * h  # (p, C) columns: the raw directions h_c s_c
         base = per_call * j
@@ -97,12 +104,12 @@ def _directional(model, X, S_list, eps, Nc):
             rows[r + 2] = X[j][0] - d[:, a] + d[:, b]
             rows[r + 3] = X[j][0] - d[:, a] - d[:, b]
     g = model.step(rows)[0]  # (N*per_call, n)
-    D = np.zeros((N * n, C), model.dtype)
-    d2 = np.zeros((N * n, C * C), model.dtype)
+    D = np.zeros((N * n, C), dtype=model.dtype)
+    d2 = np.zeros((N * n, C * C), dtype=model.dtype)
     for j in range(N):
         base = per_call * j
         g0 = g[base]
-        present = np.any(S_list[j] != 0.0, axis=0)  # (C,) does U_c reach call j?
+        present = np.max(np.abs(S_list[j]), axis=0) > 0.0  # (C,) does U_c reach call j?
         for c in range(C):
             if not present[c]:
                 continue
@@ -133,12 +140,12 @@ def horizon_derivatives(model, X, Nc: int, mode: str = "stencil", eps: float = E
     if mode == "stencil-shared":
         return _directional(model, X, S_list, eps, Nc)
     if mode == "stencil":
-        D = np.zeros((N * n, Nc * M_INPUTS), model.dtype)
+        D = np.zeros((N * n, Nc * M_INPUTS), dtype=model.dtype)
         for j, theta_t in enumerate(stencil_jacobians(model, X, eps)):
             D[n * j:n * (j + 1)] = np.dot(theta_t, S_list[j])  # Eq. (first_derivative)
         return D, _directional(model, X, S_list, eps, Nc)[1]
     if mode == "backprop":
-        D = np.zeros((N * n, Nc * M_INPUTS), model.dtype)
+        D = np.zeros((N * n, Nc * M_INPUTS), dtype=model.dtype)
         for j, J in enumerate(backprop_jacobians(model, X)):
             D[n * j:n * (j + 1)] = np.dot(J, S_list[j])
         return D, None
@@ -151,7 +158,7 @@ def chain_rollout(model, jacobians, S_list):
     """D_j = J_j S_j + sum_k J_j[:, alpha_k] D_{j-k-1}: the recursion's exact derivative."""
     n, N = N_OUTPUTS, len(jacobians)
     a0 = model.n_d * M_INPUTS
-    D = np.zeros((N * n, S_list[0].shape[1]), model.dtype)
+    D = np.zeros((N * n, S_list[0].shape[1]), dtype=model.dtype)
     for j in range(N):
         J = jacobians[j]  # (n, p)
         Dj = np.dot(J, S_list[j])  # (n, C) through tau

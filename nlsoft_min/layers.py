@@ -124,7 +124,7 @@ class Dense:
         """
         x, a, y = cache
         W = self.params["weight"]
-        dy = np.asarray(dy, dtype=self.dtype)
+        dy = np.array(dy, dtype=self.dtype)
         da = _activation_backward(dy, a, y, self.activation)  # (B, n_out)   from (D2)
         grads = None
         if need_grads:

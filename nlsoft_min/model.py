@@ -85,10 +85,10 @@ class RecursiveModel:
                 layer = make_layer(kind, n_in=n_in, n_hidden=units, rng=rng, dtype=dtype)
             self.layers.append(layer)
             n_in = units
-        self.x_offset = np.zeros(self.p, dtype)  # (p,)
-        self.x_scale = np.ones(self.p, dtype)  # (p,)
-        self.y_offset = np.zeros(N_OUTPUTS, dtype)  # (n,) [mm]
-        self.y_scale = np.ones(N_OUTPUTS, dtype)  # (n,) [mm]
+        self.x_offset = np.zeros(self.p, dtype=dtype)  # (p,)
+        self.x_scale = np.ones(self.p, dtype=dtype)  # (p,)
+        self.y_offset = np.zeros(N_OUTPUTS, dtype=dtype)  # (n,) [mm]
+        self.y_scale = np.ones(N_OUTPUTS, dtype=dtype)  # (n,) [mm]
         self.provenance: dict = {}
 
     # ---------------------------------------------------------------- sizes
@@ -143,7 +143,7 @@ class RecursiveModel:
 
     def normalise(self, x):
         """Raw inputs (B, p) -> x_n (B, p)."""
-        return (np.asarray(x, self.dtype) - self.x_offset) / self.x_scale
+        return (np.array(x, dtype=self.dtype) - self.x_offset) / self.x_scale
 
     def step(self, x, states=None):
         """One call of h on raw inputs x (B, p) -> (y_hat (B, n) [mm], new states).
@@ -168,10 +168,10 @@ class RecursiveModel:
                 for name, arr in layer.params.items()]
 
     def set_normalisation(self, x_offset, x_scale, y_offset, y_scale):
-        self.x_offset = np.asarray(x_offset, self.dtype).copy()
-        self.x_scale = np.asarray(x_scale, self.dtype).copy()
-        self.y_offset = np.asarray(y_offset, self.dtype).copy()
-        self.y_scale = np.asarray(y_scale, self.dtype).copy()
+        self.x_offset = np.array(x_offset, dtype=self.dtype)
+        self.x_scale = np.array(x_scale, dtype=self.dtype)
+        self.y_offset = np.array(y_offset, dtype=self.dtype)
+        self.y_scale = np.array(y_scale, dtype=self.dtype)
 
     def astype(self, dtype) -> RecursiveModel:
         """A copy computing in ``dtype`` (float32 is what the ESP32 runs)."""
@@ -259,7 +259,7 @@ def _array(value, shape, where, dtype):
         raise InputError(f"{where}: shape {arr.shape}, expected {tuple(shape)}")
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{where}: contains NaN or Inf")
-    return arr.astype(dtype)
+    return np.array(arr, dtype=dtype)
 
 
 def model_from_dict(doc, path, dtype=np.float64) -> RecursiveModel:

@@ -36,7 +36,7 @@ def horizon_inputs(model, U, u_past, y_past, l, j: int, Y_hat, Nc: int):
     """x_j (B, p): the inputs of call j for each of the B candidates U (B, Nc*m)."""
     m, n = M_INPUTS, N_OUTPUTS
     B = U.shape[0]
-    x = np.zeros((B, model.p), model.dtype)  # (B, p)
+    x = np.zeros((B, model.p), dtype=model.dtype)  # (B, p)
     for k in range(model.n_d):  # tau slot k holds u_{k+j-k}
         c = control_index(j, k, Nc)
         if c >= 0:
@@ -62,7 +62,7 @@ def predict_horizon(model, U, u_past, y_past, l, N: int, Nc: int):
     input batches x_j (B, p) (the derivatives evaluate h around them).
     """
     B = U.shape[0]
-    Y_hat = np.zeros((B, N * N_OUTPUTS), model.dtype)  # (B, N*n)
+    Y_hat = np.zeros((B, N * N_OUTPUTS), dtype=model.dtype)  # (B, N*n)
     X = []
     for j in range(N):
         x = horizon_inputs(model, U, u_past, y_past, l, j, Y_hat, Nc)
@@ -74,7 +74,7 @@ def predict_horizon(model, U, u_past, y_past, l, N: int, Nc: int):
 def control_selection(model, j: int, Nc: int) -> np.ndarray:
     """S_j (p, Nc*m): dx_j/dU through tau alone; S_j[m k + i, m c + i] = 1 if slot k holds U_c."""
     m = M_INPUTS
-    S = np.zeros((model.p, Nc * m), model.dtype)
+    S = np.zeros((model.p, Nc * m), dtype=model.dtype)
     for k in range(model.n_d):
         c = control_index(j, k, Nc)
         if c >= 0:

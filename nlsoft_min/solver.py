@@ -22,6 +22,10 @@ import numpy as np
 
 MU_LADDER = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1.0, 1e2)  # Levenberg damping tried in turn
 ALPHAS = (1.0, 0.5, 0.25)  # line-search step sizes, evaluated together
+# Costs closer than this (relative to J) are ties. float32 round-off moves J by ~1e-6 of
+# itself: comparisons finer than that would make a float32 board pick another step than
+# the float64 PC (golden.float32_step_deviation).
+TIE_TOL = 1e-4
 TRUST_DAMPING = (2.0, 1e2)  # extra damped candidates, in units of gershgorin(H)
 
 
@@ -29,7 +33,7 @@ def cholesky_solve(A, g):
     """Solve A x = g for symmetric A (C, C) by Cholesky, A = L L^T; None if A is not
     positive definite (a pivot <= 0 or not finite)."""
     C = A.shape[0]
-    L = np.zeros((C, C), A.dtype)
+    L = np.zeros((C, C), dtype=A.dtype)
     for i in range(C):
         for j in range(i + 1):
             acc = A[i, j]
@@ -41,13 +45,13 @@ def cholesky_solve(A, g):
                 L[i, i] = np.sqrt(acc)
             else:
                 L[i, j] = acc / L[j, j]
-    y = np.zeros(C, A.dtype)  # L y = g
+    y = np.zeros(C, dtype=A.dtype)  # L y = g
     for i in range(C):
         acc = g[i]
         for k in range(i):
             acc -= L[i, k] * y[k]
         y[i] = acc / L[i, i]
-    x = np.zeros(C, A.dtype)  # L^T x = y
+    x = np.zeros(C, dtype=A.dtype)  # L^T x = y
     for i in range(C - 1, -1, -1):
         acc = y[i]
         for k in range(i + 1, C):
@@ -101,10 +105,19 @@ def newton_iteration(U, J, g, H, evaluate, lo, hi):
         damped = cholesky_solve(H + mu * scale * np.eye(C, dtype=H.dtype), -g)
         if damped is not None:
             steps.append(damped)
-    candidates = project(np.array([U + d for d in steps]), lo, hi)  # (B, C)
-    costs, aux = evaluate(candidates)
-    costs = np.where(np.isnan(costs), np.inf, costs)  # a NaN candidate never wins
-    best = int(np.argmin(costs))
-    if not costs[best] < J:  # J never increases
+    candidates = np.zeros((len(steps), C), dtype=U.dtype)  # (B, C)
+    for i, d in enumerate(steps):
+        candidates[i] = U + d
+    candidates = project(candidates, lo, hi)
+    costs, aux = evaluate(candidates)  # (B,)
+    J_min = J
+    for i in range(len(steps)):
+        if costs[i] < J_min:  # a NaN candidate never wins
+            J_min = float(costs[i])
+    tie = TIE_TOL * (abs(J) + 1.0)
+    if not J_min < J - tie:  # no gain beyond round-off: keep U (so J never increases)
         return U, J, -1, aux
-    return candidates[best], float(costs[best]), best, aux
+    for i in range(len(steps)):  # the longest step that ties with the best
+        if costs[i] <= J_min + tie:
+            return candidates[i], float(costs[i]), i, aux
+    return U, J, -1, aux
