@@ -1,0 +1,226 @@
+"""The recursive-network predictive controller (paper, "Nonlinear Online Controller").
+
+The block diagram of Fig. pipeline (B), one call of ``step`` per sample:
+
+    sensors l_k, reference y_ref(k+1..k+N)
+      -> predict_horizon (N calls of h, Fig. pipeline (C))        y_hat, inputs x_j
+      -> horizon_derivatives (stencil / backprop / chain)         dy_hat/dU, d2y_hat/dU2
+      -> CostTerms.gradient_hessian (Eqs. cost1, cost2)           g, H
+      -> newton_iteration (Eq. NR, damped, line search, limits)   U
+      -> u_k = U_0 to the servos; y_hat_{k+1} = h(u_k, ...) into the alpha queue
+
+It needs nothing but sensors in and commands out, so it drives any plant whose log
+trained the model. Motion capture is never used: alpha holds the model's own
+predictions, started from a known pose and position (``reset``).
+
+Whatever it is fed, ``step`` returns a finite command inside the servo limits: bad
+sensors (NaN, Inf, out of range, not w numbers), a reference that is not (N, n), not
+finite or outside the workspace the model was trained on, or a solver that produces
+non-finite numbers make it hold the last safe command and set ``fault`` for that step.
+
+Mirrors nlsoft_min/controller.py line for line (the MicroPython/ulab port); every
+difference carries a ``# MP:`` comment.
+"""
+
+import math
+
+from nlsoft.backend import FLOAT, np
+from nlsoft.cost import CostTerms
+from nlsoft.derivatives import EPS_DEFAULT, MODES, horizon_derivatives
+from nlsoft.errors import InputError
+from nlsoft.model import M_INPUTS, N_OUTPUTS, W_SENSORS
+from nlsoft.predictor import control_selections, predict_horizon
+from nlsoft.solver import newton_iteration, project
+
+FAULTS = ("sensors", "reference", "solver")
+# Share of the barrier width that commands keep clear of its poles: 0.015 deg of the
+# RX-64's 150 deg, far below its 0.29 deg step, and wide enough that float32 still
+# resolves the barrier there (at 1e-6 its round-off moved J by ~1, a tie of the solver).
+POLE_MARGIN = 1e-4
+
+
+class ControllerConfig:
+    """Settings of the controller; symbols as in the paper (docs/glossary in docs/)."""
+
+    # Defaults tuned on the twin with the shipped GRU (docs/controller.md, "Tuning").
+    N: int = 12  # prediction horizon: calls of h per prediction (100 ms at 120 Hz, the
+    # twin's step response is 90 % done by then)
+    N1: int = 1  # first horizon step in the cost (1-based)
+    N2: int | None = None  # last horizon step in the cost; None -> N
+    Nc: int = 1  # control horizon: free moves u_k .. u_{k+Nc-1}
+    Q: tuple = (1.0, 1.0, 1.0)  # output weights [1/mm^2], diagonal (n,) or full (n, n)
+    # Input-rate weights [1/rad^2], diagonal (m,) or full (m, m). Large, as the authors'
+    # (Lambda = I against Q = 1e-3 per mm^2): the models' dy/du is too small
+    # (docs/controller.md), and a light Lambda turns that into steps into the limits.
+    Lam: tuple = (1000.0, 1000.0)
+    # Barrier strength [rad]. Strong enough to pull the commands towards the middle of
+    # the range, away from the slack ranges at its low ends: with 1e-4 the GRU's first
+    # Newton steps ran into them in half the runs (docs/controller.md).
+    s: float = 3.0
+    r_rad: tuple | None = None  # barrier width per servo; None -> u_max - u_min
+    b_rad: tuple | None = None  # barrier centre per servo; None -> (u_max + u_min) / 2
+    eps: float = EPS_DEFAULT  # stencil step, normalised input units
+    mode: str = "chain"  # derivative mode, one of derivatives.MODES; the paper's
+    # "stencil" is there too, but tracks worse on the twin (docs/results.md)
+    iterations: int = 1  # Newton iterations per control step (1 on the rig)
+    u_min_rad: tuple = (math.radians(-100.0), math.radians(-100.0))  # MP: no dataclasses
+    u_max_rad: tuple = (math.radians(50.0), math.radians(50.0))  # MP: no dataclasses
+    sensor_range: tuple = (-0.05, 1.05)  # accepted normalised sensor values
+
+    def __init__(self, **settings):  # MP: MicroPython has no dataclasses
+        for key, value in settings.items():
+            if not hasattr(ControllerConfig, key):
+                raise InputError(f"unknown controller setting {key!r}")
+            setattr(self, key, value)
+        self.__post_init__()
+
+    def __post_init__(self):
+        if self.N2 is None:
+            self.N2 = self.N
+        if not 1 <= self.N1 <= self.N2 <= self.N:
+            raise InputError(f"need 1 <= N1 <= N2 <= N, got N1={self.N1} N2={self.N2} "
+                             f"N={self.N}")
+        if not 1 <= self.Nc <= self.N:
+            raise InputError(f"need 1 <= Nc <= N, got Nc={self.Nc} N={self.N}")
+        if self.mode not in MODES:
+            raise InputError(f"derivative mode {self.mode!r}: choose one of {', '.join(MODES)}")
+        if self.iterations < 1 or self.s <= 0 or self.eps <= 0:
+            raise InputError("iterations >= 1, s > 0 and eps > 0 are required")
+        lo = np.array(self.u_min_rad, dtype=FLOAT)  # MP: ulab's dtype codes
+        hi = np.array(self.u_max_rad, dtype=FLOAT)  # MP: ulab's dtype codes
+        if lo.shape != (M_INPUTS,) or hi.shape != (M_INPUTS,) or np.any(lo >= hi):
+            raise InputError(f"servo limits must be {M_INPUTS} pairs with u_min < u_max")
+        if self.r_rad is None:
+            self.r_rad = tuple(hi - lo)
+        if self.b_rad is None:
+            self.b_rad = tuple(0.5 * (hi + lo))
+
+    def matrix(self, value, size):
+        arr = np.array(value, dtype=FLOAT)  # MP: ulab's dtype codes
+        return np.diag(arr) if arr.ndim == 1 else arr.reshape((size, size))
+
+
+class Controller:
+    """``reset(u0_rad, y0_mm)``, then ``u_rad = step(sensors, reference)`` every sample."""
+
+    def __init__(self, model, config: ControllerConfig | None = None):
+        if model.carry_state:
+            raise InputError("the controller does not support carry_state models yet")
+        self.model = model
+        self.config = config if config is not None else ControllerConfig()
+        c, dt = self.config, model.dtype
+        self.terms = CostTerms(c.matrix(c.Q, N_OUTPUTS), c.matrix(c.Lam, M_INPUTS), c.N, c.N1,
+                               c.N2, c.Nc, c.s, c.r_rad, c.b_rad, dt)
+        # Every candidate stays a hair inside the barrier's poles and the servo limits.
+        inner = POLE_MARGIN * (self.terms.hi - self.terms.lo)
+        lim_lo = np.concatenate((np.array(c.u_min_rad, dtype=dt),) * c.Nc)
+        lim_hi = np.concatenate((np.array(c.u_max_rad, dtype=dt),) * c.Nc)
+        self.lo = np.maximum(self.terms.lo + inner, lim_lo)  # (C,)
+        self.hi = np.minimum(self.terms.hi - inner, lim_hi)  # (C,)
+        # The reference must lie where the model was trained: its output range.
+        self.ref_lo = np.concatenate((model.y_offset - model.y_scale,) * c.N)  # (N*n,)
+        self.ref_hi = np.concatenate((model.y_offset + model.y_scale,) * c.N)
+        self.S_list = control_selections(model, c.N, c.Nc)  # dx_j/dU through tau, constant
+        self.fault = None
+        self.fault_counts = {name: 0 for name in FAULTS}
+
+    def reset(self, u0_rad, y0_mm):
+        """Start at rest: tau filled with u0, alpha with the known position y0."""
+        c, m = self.config, self.model
+        u0, y0 = _as_array(u0_rad, m.dtype), _as_array(y0_mm, m.dtype)
+        if (u0 is None or y0 is None or u0.shape != (M_INPUTS,) or y0.shape != (N_OUTPUTS,)
+                or not (np.all(np.isfinite(u0)) and np.all(np.isfinite(y0)))):
+            raise InputError(f"reset needs finite u0_rad ({M_INPUTS},) and y0_mm "
+                             f"({N_OUTPUTS},), got {u0!r} and {y0!r}")
+        u0 = project(u0, self.lo[:M_INPUTS], self.hi[:M_INPUTS])
+        self.u_last = u0.copy()  # (m,) the last command sent
+        self.u_past = np.zeros((max(m.n_d - 1, 1), M_INPUTS), dtype=m.dtype) + u0  # (n_d-1, m)
+        self.y_past = np.zeros((m.d_d, N_OUTPUTS), dtype=m.dtype) + y0  # (d_d, n)
+        self.y_hat = self.y_past[0].copy()  # (n,) the current estimate y_hat_k
+        self.U = np.concatenate((u0,) * c.Nc)  # (C,) the solution, warm start of the next step
+        self.l_last = None
+        self.fault = None
+        self.fault_counts = {name: 0 for name in FAULTS}
+
+    # ------------------------------------------------------------------ one sample
+    def step(self, sensors, reference) -> np.ndarray:
+        """u_k (m,) [rad] from the sensors l_k (w,) and the references y_ref (N, n) [mm]
+        for samples k+1 .. k+N."""
+        c = self.config
+        self.fault = None
+        l, ref = _as_array(sensors, self.model.dtype), _as_array(reference, self.model.dtype)
+        lo_s, hi_s = c.sensor_range
+        if l is None or l.size != W_SENSORS or not (np.all(l >= lo_s) and np.all(l <= hi_s)):
+            return self._hold("sensors")  # NaN fails the range test too
+        l = l.reshape((W_SENSORS,))
+        # (N, n) exactly: a transposed (n, N) array has the right size but scrambled rows.
+        if ref is None or ref.shape != (c.N, N_OUTPUTS):
+            return self._hold("reference")
+        ref = ref.reshape((c.N * N_OUTPUTS,))
+        if not (np.all(ref >= self.ref_lo) and np.all(ref <= self.ref_hi)):
+            return self._hold("reference")
+        U = self.U.copy()  # warm start: the last solution shifted by one move
+        for i in range(U.shape[0] - M_INPUTS):
+            U[i] = self.U[i + M_INPUTS]
+        U = project(U, self.lo, self.hi)
+        y_next = None
+        for _ in range(c.iterations):
+            Y, X = self._predict(U.reshape((1, U.shape[0])), l)
+            J = self.terms.cost(Y[0], ref, U, self.u_last)
+            D, d2 = horizon_derivatives(self.model, X, c.Nc, c.mode, c.eps, self.S_list)
+            g, H = self.terms.gradient_hessian(Y[0], ref, D, d2, U, self.u_last)
+            U, J, best, Yc = newton_iteration(U, J, g, H, self._evaluator(l, ref), self.lo,
+                                              self.hi)
+            y_next = (Yc[best] if best >= 0 else Y[0])[:N_OUTPUTS]
+        u = U[:M_INPUTS]
+        if not (np.all(np.isfinite(U)) and np.all(np.isfinite(y_next))):
+            return self._hold("solver")
+        self.U = U
+        self.l_last = l
+        return self._advance(u.copy(), y_next)
+
+    def _predict(self, U, l):
+        return predict_horizon(self.model, U, self.u_past, self.y_past, l, self.config.N,
+                               self.config.Nc)
+
+    def _evaluator(self, l, ref):
+        def evaluate(candidates):
+            Y, _ = self._predict(candidates, l)
+            return self.terms.cost_batch(Y, ref, candidates, self.u_last), Y
+        return evaluate
+
+    def _advance(self, u, y_next):
+        """Shift tau and alpha: u_k in, y_hat_{k+1} in; return u_k."""
+        for i in range(self.u_past.shape[0] - 1, 0, -1):
+            self.u_past[i] = self.u_past[i - 1]
+        self.u_past[0] = u
+        for i in range(self.y_past.shape[0] - 1, 0, -1):
+            self.y_past[i] = self.y_past[i - 1]
+        self.y_past[0] = y_next
+        self.y_hat = y_next
+        self.u_last = u
+        return u.copy()
+
+    def _hold(self, fault):
+        """Hold the last safe command; keep the estimate running on the last good sensors."""
+        self.fault = fault
+        self.fault_counts[fault] += 1
+        u = self.u_last.copy()
+        y_next = self.y_hat
+        if self.l_last is not None:
+            U = np.concatenate((u,) * self.config.Nc).reshape((1, self.U.shape[0]))
+            Y, _ = predict_horizon(self.model, U, self.u_past, self.y_past, self.l_last, 1,
+                                   self.config.Nc)
+            if np.all(np.isfinite(Y)):
+                y_next = Y[0, :N_OUTPUTS]
+        self.U = np.concatenate((u,) * self.config.Nc)
+        return self._advance(u, y_next)
+
+
+def _as_array(value, dtype):
+    """``value`` as an array of ``dtype``, or None if it is not numbers (strings, ragged
+    lists, objects): the controller then faults instead of raising."""
+    try:
+        return np.array(value, dtype=dtype)
+    except (TypeError, ValueError, OverflowError):
+        return None

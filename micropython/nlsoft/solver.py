@@ -1,0 +1,124 @@
+"""Newton-Raphson on the NGPC cost (paper, "Newton-Raphson Solver", Eq. NR).
+
+    (d2J/dU2)(k) (U(k+1) - U(k)) = -(dJ/dU)(k)                                   Eq. (NR)
+
+made safe for a Hessian that is indefinite or singular (the second-derivative term of
+Eq. (cost2) can make it so, and a flat model makes it singular):
+- Levenberg damping: H + mu I with the smallest mu in MU_LADDER (times the largest
+  absolute row sum of H, a Gershgorin bound on |eigenvalue|, so the last rung makes
+  any finite H positive definite) for which the written-out Cholesky factorisation
+  succeeds;
+- a line search over the step sizes ALPHAS plus two strongly damped steps
+  (TRUST_DAMPING, for a step that lands many box-widths away), all candidates evaluated
+  in one batched prediction, keeping the current U when no candidate lowers J, so J
+  never increases;
+- projection of every candidate onto the servo limits, strictly inside the barrier.
+The small dense solve is written out (no linalg.solve) so that MicroPython can mirror it.
+
+Mirrors nlsoft_min/solver.py line for line (the MicroPython/ulab port); every
+difference carries a ``# MP:`` comment.
+"""
+
+from nlsoft.backend import np
+
+MU_LADDER = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1.0, 1e2)  # Levenberg damping tried in turn
+ALPHAS = (1.0, 0.5, 0.25)  # line-search step sizes, evaluated together
+# Costs closer than this (relative to J) are ties. float32 round-off moves J by ~1e-6 of
+# itself: comparisons finer than that would make a float32 board pick another step than
+# the float64 PC (golden.float32_step_deviation).
+TIE_TOL = 1e-4
+TRUST_DAMPING = (2.0, 1e2)  # extra damped candidates, in units of gershgorin(H)
+
+
+def cholesky_solve(A, g):
+    """Solve A x = g for symmetric A (C, C) by Cholesky, A = L L^T; None if A is not
+    positive definite (a pivot <= 0 or not finite)."""
+    C = A.shape[0]
+    L = np.zeros((C, C), dtype=A.dtype)
+    for i in range(C):
+        for j in range(i + 1):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not acc > 0.0:  # also catches NaN
+                    return None
+                L[i, i] = np.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    y = np.zeros(C, dtype=A.dtype)  # L y = g
+    for i in range(C):
+        acc = g[i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+    x = np.zeros(C, dtype=A.dtype)  # L^T x = y
+    for i in range(C - 1, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, C):
+            acc -= L[k, i] * x[k]
+        x[i] = acc / L[i, i]
+    return x
+
+
+def gershgorin(H) -> float:
+    """A bound on |eigenvalues of H|: the largest absolute row sum (at least 1e-12).
+
+    (The mean of |diag H| is no bound: an indefinite H with a small diagonal, e.g.
+    [[0, 1], [1, 0]], defeated every rung of the damping ladder.)
+    """
+    return max(float(np.max(np.sum(np.abs(H), axis=1))), 1e-12)
+
+
+def newton_direction(H, g):
+    """Delta U = -(H + mu I)^-1 g with the least damping mu that makes H + mu I positive
+    definite; None if none does (H not finite)."""
+    C = H.shape[0]
+    scale = gershgorin(H)  # H + 1e2 scale I is positive definite
+    for mu in MU_LADDER:
+        step = cholesky_solve(H + mu * scale * np.eye(C, dtype=H.dtype), -g)
+        if step is not None:
+            return step
+    return None
+
+
+def project(U, lo, hi):
+    """Clip U (B, C) or (C,) into [lo, hi] (C,) each."""
+    return np.minimum(np.maximum(U, lo), hi)
+
+
+def newton_iteration(U, J, g, H, evaluate, lo, hi):
+    """One safeguarded Newton step from U (C,) with cost J, gradient g and Hessian H.
+
+    The candidates are the Newton step scaled by ALPHAS and, for when that step is far
+    too long (an ill-conditioned H puts it many box-widths away, where projection makes
+    every scaled copy worse), the strongly damped steps -(H + mu I)^-1 g for mu in
+    TRUST_DAMPING (times gershgorin(H)), which turn towards the steepest descent and
+    shrink. ``evaluate(candidates (B, C)) -> (J (B,), aux)`` costs them in one batch.
+    Returns (U_new, J_new, index of the accepted candidate or -1 if U was kept, aux).
+    """
+    step = newton_direction(H, g)
+    if step is None:
+        return U, J, -1, None
+    C, scale = H.shape[0], gershgorin(H)
+    steps = [a * step for a in ALPHAS]
+    for mu in TRUST_DAMPING:
+        damped = cholesky_solve(H + mu * scale * np.eye(C, dtype=H.dtype), -g)
+        if damped is not None:
+            steps.append(damped)
+    candidates = np.zeros((len(steps), C), dtype=U.dtype)  # (B, C)
+    for i, d in enumerate(steps):
+        candidates[i] = U + d
+    candidates = project(candidates, lo, hi)
+    costs, aux = evaluate(candidates)  # (B,)
+    J_min = J
+    for i in range(len(steps)):
+        if costs[i] < J_min:  # a NaN candidate never wins
+            J_min = float(costs[i])
+    tie = TIE_TOL * (abs(J) + 1.0)
+    if not J_min < J - tie:  # no gain beyond round-off: keep U (so J never increases)
+        return U, J, -1, aux
+    for i in range(len(steps)):  # the longest step that ties with the best
+        if costs[i] <= J_min + tie:
+            return candidates[i], float(costs[i]), i, aux
+    return U, J, -1, aux
