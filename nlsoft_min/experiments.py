@@ -71,10 +71,13 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
              events=(), replay_u=None) -> dict:
     """One closed-loop run; returns the trajectories and per-step timings.
 
-    events: (t_s, KEY, value) changes of the twin's parameters at time t_s (a load hung
-    on, interference switched on); the caller's params are not changed. replay_u (T, 2):
+    path_name: a name or CSV file for ``trajectories.make``, or a callable that builds the
+    Path from the measured neutral point [mm]. events: (t_s, KEY, value) changes of the
+    twin's parameters at time t_s (a load hung on, interference switched on); the
+    caller's params are not changed. replay_u (T, 2):
     apply these commands open loop; no controller runs, so y_hat_mm and step_s are NaN.
-    Row k of the result: u_rad and sensors are those
+    The controller was reset to (u0_rad, y0_mm), both returned. Row k of the result:
+    u_rad and sensors are those
     of sample k (the command computed from those sensors); position_mm, y_hat_mm and
     reference_mm are those of sample k+1, the sample that command acts on.
     """
@@ -90,7 +93,7 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
         recent.append(obs.position_mm)
     neutral = np.mean(recent[-NEUTRAL_SAMPLES:], axis=0)  # measured at the start
     ctl.reset(u_start, neutral)
-    path = make(path_name, neutral, seconds)
+    path = path_name(neutral) if callable(path_name) else make(path_name, neutral, seconds)
     T = len(path.positions_mm) - 1
     at_step = {}
     for t_s, key, value in events:
@@ -119,7 +122,7 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
         y[k] = obs.position_mm
     return {"reference_mm": path.positions_mm[1:T + 1], "position_mm": y, "y_hat_mm": y_hat,
             "u_rad": u, "sensors": sensors, "step_s": step_s, "faults": faults,
-            "dt_s": path.dt_s}
+            "dt_s": path.dt_s, "u0_rad": u_start, "y0_mm": neutral}
 
 
 def rmse_mm(run) -> float:

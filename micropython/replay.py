@@ -1,0 +1,82 @@
+"""Replay golden recordings (tests/golden/*.json) through nlsoft, open loop.
+
+The recording closed the loop on the twin with nlsoft_min; here the recorded sensors
+and references go through this port's controller and its commands are compared with
+the recorded ones. ``nlsoft-min golden verify`` runs it under CPython
+(``python3 replay.py FILE ... [--steps K]``, backend numpy) and under the MicroPython
+interpreter (``replay.main([...])``, backend purenp). Each file gives one JSON line:
+file, model, mode, steps, max_abs_du_rad, step_ms (mean per control step), backend.
+Not copied to the board (``nlsoft-min deploy``).
+"""
+
+import json
+import sys
+import time
+
+from nlsoft.backend import NAME
+from nlsoft.controller import Controller, ControllerConfig
+from nlsoft.model import model_from_dict
+
+
+def _now_us():
+    try:
+        return time.ticks_us()  # MicroPython
+    except AttributeError:
+        return int(time.perf_counter() * 1e6)  # CPython
+
+
+def _elapsed_us(t0):
+    try:
+        return time.ticks_diff(time.ticks_us(), t0)
+    except AttributeError:
+        return _now_us() - t0
+
+
+def window(reference_mm, k, N):
+    """Rows k .. k+N-1 of the recorded references (y_ref of samples k+1 .. k+N), the
+    last one repeated past the end (as nlsoft_min.golden.window)."""
+    last = len(reference_mm) - 1
+    return [reference_mm[min(k + i, last)] for i in range(N)]
+
+
+def replay(doc, steps=None):
+    """The commands [[u0, u1], ...] [rad] and the mean step time [ms]."""
+    model = model_from_dict(doc["weights"], "golden weights")
+    config = ControllerConfig(**{k: (tuple(v) if isinstance(v, list) else v)
+                                 for k, v in doc["config"].items()})
+    ctl = Controller(model, config)
+    ctl.reset(doc["u0_rad"], doc["y0_mm"])
+    sensors = doc["sensors"] if steps is None else doc["sensors"][:steps]
+    out, total_us = [], 0
+    for k in range(len(sensors)):
+        ref = window(doc["reference_mm"], k, config.N)
+        t0 = _now_us()
+        u = ctl.step(sensors[k], ref)
+        total_us += _elapsed_us(t0)
+        out.append([float(u[0]), float(u[1])])
+    return out, total_us / 1000.0 / max(len(sensors), 1)
+
+
+def main(paths, steps=None):
+    for path in paths:
+        with open(path) as f:
+            doc = json.load(f)
+        u, step_ms = replay(doc, steps)
+        worst = 0.0
+        for k in range(len(u)):
+            for i in range(2):
+                worst = max(worst, abs(u[k][i] - doc["u_rad"][k][i]))
+        name = path.split("/")[-1]
+        print(json.dumps({"file": name, "model": doc["model"], "mode": doc["mode"],
+                          "steps": len(u), "max_abs_du_rad": worst, "step_ms": step_ms,
+                          "backend": NAME}))
+
+
+if __name__ == "__main__":
+    args = sys.argv[1:]
+    count = None
+    if "--steps" in args:
+        i = args.index("--steps")
+        count = int(args[i + 1])
+        args = args[:i] + args[i + 2:]
+    main(args, count)

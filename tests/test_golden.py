@@ -1,0 +1,113 @@
+"""Golden tests: every runtime gives the recorded control inputs for the recorded inputs.
+
+tests/golden/MODEL_MODE.json are closed-loop episodes of the NumPy controller on the
+twin (regenerate: ``nlsoft-min golden record``). Here they are replayed through
+nlsoft_min and micropython/nlsoft under CPython in full, through the real MicroPython
+interpreter for the first MP_STEPS steps of every episode and the whole of one, and
+nlsoft_min in float32. The complete MicroPython replay of every episode takes about
+nine minutes on two cores: ``nlsoft-min golden verify`` (docs/esp32.md has its result).
+"""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nlsoft_min import golden
+from nlsoft_min.derivatives import MODES
+
+FILES = [golden.GOLDEN_DIR / f"{m}_{mode}.json" for m in golden.MODELS for mode in MODES]
+MP_STEPS = 40  # MicroPython replays every episode this far in the suite (~1 min)
+MP_FULL = "gru_chain.json"  # and this one to its end (the shipped default, ~30 s)
+
+
+@pytest.fixture(scope="module")
+def docs():
+    return {f.name: golden.read(f) for f in FILES}
+
+
+def test_every_model_and_mode_has_an_episode_with_the_hard_parts(docs):
+    assert sorted(docs) == sorted(f.name for f in FILES)
+    for name, doc in docs.items():
+        u = np.array(doc["u_rad"])
+        assert len(u) >= 300 and len(doc["sensors"]) == len(u) == len(doc["reference_mm"])
+        assert {(e[1], e[2]) for e in doc["events"]} >= {("load_g", 137.0),
+                                                         ("em_disturbance", 0.05)}
+        hi, lo = np.array(doc["config"]["u_max_rad"]), np.array(doc["config"]["u_min_rad"])
+        assert np.all(u <= hi) and np.all(u >= lo), name
+        assert np.min(np.minimum(hi - u, u - lo)) < 1e-3, f"{name}: never reached a limit"
+
+
+def test_the_recordings_are_what_the_current_code_records(docs):
+    fresh = golden.record_episode("fc", "chain", golden.ROOT / "weights")
+    assert fresh["u_rad"] == docs["fc_chain.json"]["u_rad"]
+    assert fresh["sensors"] == docs["fc_chain.json"]["sensors"]
+
+
+def test_nlsoft_min_and_the_port_under_cpython_replay_every_episode_exactly():
+    report = golden.verify(FILES, runtimes=("nlsoft_min", "micropython-cpython"))
+    for name, episode in report["episodes"].items():
+        for runtime, du in episode["max_abs_du_rad"].items():
+            assert du <= golden.TOLERANCE_RAD, (name, runtime, du)
+        assert episode["backend"]["micropython-cpython"] == "numpy"
+    assert report["float32_step_max_abs_du_rad"] <= golden.FLOAT32_TOLERANCE_RAD, report
+    assert report["float32_free_max_abs_du_rad"] >= report["float32_step_max_abs_du_rad"]
+    assert report["passed"] and not report["missing"]
+
+
+def test_the_port_under_micropython_replays_every_episode():
+    report = golden.verify(FILES, steps=MP_STEPS, runtimes=("micropython-mp",), float32=False)
+    for name, episode in report["episodes"].items():
+        assert episode["steps"] == MP_STEPS
+        assert episode["backend"]["micropython-mp"] == "purenp"
+        du = episode["max_abs_du_rad"]["micropython-mp"]
+        assert du <= golden.TOLERANCE_RAD, (name, du)
+
+
+def test_the_port_under_micropython_replays_a_whole_episode():
+    report = golden.verify([golden.GOLDEN_DIR / MP_FULL], runtimes=("micropython-mp",),
+                           float32=False)
+    episode = report["episodes"][MP_FULL]
+    assert episode["steps"] == len(golden.read(golden.GOLDEN_DIR / MP_FULL)["u_rad"])
+    assert episode["max_abs_du_rad"]["micropython-mp"] <= golden.TOLERANCE_RAD, episode
+
+
+def test_verify_fails_on_a_tampered_recording(tmp_path, docs):
+    doc = json.loads(json.dumps(docs["lstm_backprop.json"]))
+    doc["u_rad"][5][1] += 1e-6
+    (tmp_path / "t.json").write_text(json.dumps(doc))
+    report = golden.verify([tmp_path / "t.json"], steps=10, runtimes=("nlsoft_min",),
+                           float32=False)
+    assert not report["passed"]
+    assert report["max_abs_du_rad"]["nlsoft_min"] == pytest.approx(1e-6, rel=1e-6)
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "nlsoft_min", *args], capture_output=True,
+                          text=True, cwd=golden.ROOT)
+
+
+def test_golden_verify_command(tmp_path):
+    out = tmp_path / "report.json"
+    done = cli("golden", "verify", str(FILES[0]), "--steps", "20", "--runtimes",
+               "nlsoft_min", "micropython-cpython", "--json", str(out))
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout)
+    assert summary["passed"] and summary["files"] == 1
+    assert json.loads(out.read_text())["episodes"][FILES[0].name]["steps"] == 20
+
+
+@pytest.mark.parametrize("args, message", [
+    (("golden", "verify", "nope.json"), "nope.json: cannot read golden file"),
+    (("golden", "verify", "weights/fc.json"), "weights/fc.json: not an nlsoft-min golden"),
+    (("golden", "verify", "--runtimes", "java"), "unknown runtime 'java'"),
+    (("golden", "verify", "--steps", "0"), "--steps 0: must be at least 1"),
+    (("golden", "record", "--out-dir", "no/such/dir"), "no/such/dir: folder does not exist"),
+])
+def test_golden_command_errors(args, message):
+    done = cli(*args)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"nlsoft-min: error: {message}"), lines
