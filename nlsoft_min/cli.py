@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nlsoft_min import data, experiments
+from nlsoft_min import data, deploy, experiments, golden, mpvm
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
@@ -396,6 +396,34 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_golden(args) -> int:
+    if args.action == "record":
+        for path in golden.record(args.out_dir, log=_log):
+            _log(f"wrote {path}")
+        return 0
+    if args.steps is not None:
+        _positive("--steps", args.steps)
+    report = golden.verify(args.files or None, args.steps, tuple(args.runtimes),
+                           log=_log)
+    _write_json(args.json, report)
+    keys = ("files", "max_abs_du_rad", "float32_step_max_abs_du_rad",
+            "float32_free_max_abs_du_rad", "passed")
+    print(json.dumps({k: report[k] for k in keys if k in report}))
+    if not report["passed"]:
+        sys.stderr.write(f"nlsoft-min: golden verify failed: worst |du| "
+                         f"{report['max_abs_du_rad']} rad, float32 per step "
+                         f"{report.get('float32_step_max_abs_du_rad')} rad, missing "
+                         f"{report['missing']}\n")
+        return 1
+    return 0
+
+
+def cmd_install_micropython(args) -> int:
+    mpvm.install()
+    print(mpvm.run("import sys; print(sys.implementation.name, sys.version)").strip())
+    return 0
+
+
 def run_csv(run) -> str:
     """A run as CSV: t [s], reference, true and estimated position [mm], commands [rad]."""
     cols = ["t", "ref_y0", "ref_y1", "ref_y2", "y0", "y1", "y2", "yhat_y0", "yhat_y1",
@@ -408,6 +436,26 @@ def run_csv(run) -> str:
     body = "\n".join(",".join([f"{v:.6g}" for v in row[:-2]] + [repr(float(v)) for v in row[-2:]])
                      for row in table)
     return ",".join(cols) + "\n" + body + "\n"
+
+
+def cmd_deploy(args) -> int:
+    plan = deploy.plan(args.port, args.weights, args.path, args.neutral_mm, args.u0_deg,
+                       args.seconds, args.mpy, args.stage)
+    deploy.execute(plan, args.dry_run)
+    if not args.dry_run:
+        print(f"deployed: reset the board to start it (mpremote connect {args.port} reset)")
+    return 0
+
+
+def cmd_footprint(args) -> int:
+    from nlsoft_min import footprint
+    footprint.check_settings(args.steps, args.warmup, args.host_steps, args.jobs)
+    if args.json and args.json != "-":
+        _check_out(args.json, (".json",))
+    doc = footprint.measure(args.steps, args.warmup, args.host_steps, args.jobs, log=_log)
+    print(footprint.table(doc))
+    _write_json(args.json, doc)
+    return 0
 
 
 # ------------------------------------------------------------------------ parser
@@ -509,11 +557,55 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_figures)
 
+    p = sub.add_parser("golden", help="record golden episodes, or replay them in every runtime")
+    p.add_argument("action", choices=("record", "verify"))
+    p.add_argument("files", nargs="*", help="verify: golden files (default: tests/golden/*)")
+    p.add_argument("--out-dir", default=str(golden.GOLDEN_DIR), help="record: folder")
+    p.add_argument("--steps", type=int, help="verify: only the first STEPS of each episode")
+    p.add_argument("--runtimes", nargs="+", default=list(golden.RUNTIMES),
+                   help=f"verify: some of {', '.join(golden.RUNTIMES)}")
+    p.add_argument("--json", help="verify: write the full report here ('-': stdout)")
+    p.set_defaults(func=cmd_golden)
+
+    p = sub.add_parser("install-micropython",
+                       help="install the pinned MicroPython WebAssembly build (npm ci)")
+    p.set_defaults(func=cmd_install_micropython)
+
     p = sub.add_parser("demo", help="the main job: the shipped GRU tracks the Eight on the twin")
     p.add_argument("--out", default=".", help="folder for demo_eight.csv and demo_eight.png")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("deploy", help="copy the ESP32 application onto a board (mpremote)")
+    p.add_argument("--port", required=True, help="the board's serial port, e.g. /dev/ttyUSB0")
+    p.add_argument("--mpy", action="store_true",
+                   help="compile nlsoft with mpy-cross -march=xtensawin first")
+    p.add_argument("--weights", default="gru", help="fc, gru, lstm or FILE.json")
+    p.add_argument("--path", default="eight", help="eight, pringle, line, point or FILE.csv")
+    p.add_argument("--seconds", type=float, help="path length (default: its own)")
+    p.add_argument("--neutral-mm", type=float, nargs=3, metavar=("Y0", "Y1", "Y2"),
+                   help="the rig's measured neutral point [mm] (default: the twin's)")
+    p.add_argument("--u0-deg", type=float, nargs=2, metavar=("U1", "U2"),
+                   help="start pose [deg] (default: the twin's, -70 -50)")
+    p.add_argument("--stage", help="local staging folder (default: build/esp32)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the files and mpremote commands; touch nothing")
+    p.set_defaults(func=cmd_deploy)
+
+    from nlsoft_min import footprint
+    p = sub.add_parser("footprint", help="flash, code, heap, array work and step time per "
+                                         "model and mode (MicroPython and CPython)")
+    p.add_argument("--steps", type=int, default=footprint.STEPS,
+                   help="measured steps per golden episode (MicroPython, counts)")
+    p.add_argument("--warmup", type=int, default=footprint.WARMUP,
+                   help="steps before the measured ones")
+    p.add_argument("--host-steps", type=int, default=footprint.HOST_STEPS,
+                   help="steps timed under CPython")
+    p.add_argument("--jobs", type=int, default=1, help="MicroPython interpreters at once")
+    p.add_argument("--json", help="write the full report here ('-': stdout)")
+    p.set_defaults(func=cmd_footprint)
+
     return parser
 
 

@@ -1,0 +1,81 @@
+"""Settings of the ESP32 application (main.py); docs/esp32.md has the wiring.
+
+Every number carries its unit and where it comes from: the paper, the ROBOTIS e-Manual
+(Protocol 1.0 and RX-64 pages), the ESP32 / MicroPython documentation, or "our choice"
+when nothing dictates it. ``nlsoft-min deploy`` copies this file to the board and sets
+WEIGHTS_FILE; edit the rest here (or on the board) to match your rig.
+
+Servo mapping (rig.ServoMap): the command u_i [rad] of servo i becomes the goal position
+
+    ticks_i = clip(round(SERVO_ZERO_TICKS[i] + SERVO_SIGN[i] * u_i * 1023 / (300 deg)),
+                   SERVO_TICK_LIMITS[i])
+
+so u = 0 is the servo's centre (512 ticks = 150 deg) unless SERVO_ZERO_TICKS moves it,
+and SERVO_SIGN = -1 turns a servo mounted the other way round.
+"""
+
+# ------------------------------------------------------------------------ loop
+RATE_HZ = 120  # [Hz] the paper's sampling rate (8.33 ms), the rate the models were trained at
+AUTORUN = True  # [bool] main.py starts the application at boot on an ESP32; False: REPL only
+
+# ------------------------------------------------------------------------ files on the flash
+WEIGHTS_FILE = "weights/gru.json"  # model weights (nlsoft-min deploy --weights sets this line)
+PATH_FILE = "path.json"  # reference path written by nlsoft-min deploy (dt_s, u0, y0, points)
+CALIBRATION_FILE = "calibration.json"  # per-channel sensor maxima, written by App.calibrate
+
+# ------------------------------------------------------------------------ controller
+# Keyword arguments of nlsoft.controller.ControllerConfig; unnamed settings keep its
+# defaults, tuned on the twin with the shipped GRU (docs/controller.md). N = 12 samples
+# = 100 ms of horizon at 120 Hz; "chain" is the derivative mode the twin tracked best with.
+CONTROLLER = {"N": 12, "mode": "chain"}
+
+# ------------------------------------------------------------------------ sensors
+SENSOR_SOURCE = "adc"  # "adc": 11 ESP32 ADC pins; "serial": lines from a sensor board
+# GPIO numbers of the 11 channels, in the order of the model's l_1 .. l_11. The first six
+# are ADC1 (GPIO 32-39 on an ESP32-WROOM), the last five ADC2, which the ESP32 cannot read
+# while Wi-Fi is on (ESP-IDF ADC documentation); strapping pins 0, 2, 12, 15 are avoided.
+ADC_PINS = (36, 39, 34, 35, 32, 33, 25, 26, 27, 14, 13)
+ADC_ATTEN = "ATTN_11DB"  # machine.ADC attenuation: 11 dB, input range up to ~3.3 V (ESP32)
+# UART of the sensor board (SENSOR_SOURCE = "serial"): MicroPython machine.UART id and
+# pins [GPIO] (our choice; UART1's default pins are the flash's on a WROOM), 115200 bps
+# [bit/s]: 120 lines/s of up to 11 x 6 characters need ~80 kbit/s.
+SENSOR_UART = {"id": 1, "baudrate": 115200, "tx": 19, "rx": 18}
+SENSOR_MAX_STALE_READS = 3  # [samples] reads without a new line before the stream is gone
+
+# ------------------------------------------------------------------------ Dynamixel bus
+# UART 2 on GPIO 17 (TX) / 16 (RX), the ESP32's default UART2 pins. 57600 bit/s is the
+# RX-64's factory Baud Rate (register 4 = 34, e-Manual). A 14-byte SYNC_WRITE then takes
+# 2.4 ms of the 8.3 ms period; set the servos to 1 Mbit/s (register 4 = 1) with Dynamixel
+# Wizard and put 1000000 here to cut that to 0.14 ms.
+DXL_UART = {"id": 2, "baudrate": 57600, "tx": 17, "rx": 16}
+DXL_DIR_PIN = 4  # [GPIO] transceiver direction: high = transmit (e-Manual, DIRECTION485)
+SERVO_IDS = (1, 2)  # Dynamixel IDs of servo 1 and 2 (factory ID is 1: give one of them 2)
+SERVO_ZERO_TICKS = (512, 512)  # [ticks] goal at u = 0 rad: the centre, 150 deg (e-Manual)
+SERVO_SIGN = (1, 1)  # +1: increasing u increases the goal position; check on your rig
+# [ticks] goal limits per servo. The controller's range -100 .. 50 deg maps to 171 .. 683
+# with the settings above; 150 .. 700 adds ~6 deg of margin. Set them to your rig's safe
+# range (tendons taut, mesh not overstretched) before the first run.
+SERVO_TICK_LIMITS = ((150, 700), (150, 700))
+START_MOVING_SPEED = 100  # [0.111 rpm] ~11 rpm for the moves to the start and calibration poses
+CONTROL_MOVING_SPEED = 0  # [0.111 rpm] 0 = full speed, no speed control (e-Manual), in the loop
+START_SETTLE_S = 2.0  # [s] at the start pose before the loop (the twin's runs settle 1 s)
+
+# ------------------------------------------------------------------------ calibration
+# Poses [deg] (servo 1, servo 2) driven through by App.calibrate, which keeps the maximum of
+# every channel (the authors' normalisation, FACTS.md; their poses are not published): the
+# start pose, the corners of the command square, its centre, and back to the start pose.
+CALIBRATION_POSES_DEG = ((-70.0, -50.0), (-100.0, -100.0), (50.0, -100.0), (50.0, 50.0),
+                         (-100.0, 50.0), (-25.0, -25.0), (-70.0, -50.0))
+CALIBRATION_MOVE_S = 1.5  # [s] linear ramp of the goal from one pose to the next
+CALIBRATION_DWELL_S = 1.0  # [s] held at each pose while sampling
+
+# ------------------------------------------------------------------------ safety
+# [ms] machine.WDT timeout (>= 1 s; older ESP32 ports round it down to whole seconds).
+# Long enough for a control step on stock firmware, whose pure-Python arrays are slow;
+# shorten it on ulab firmware.
+WATCHDOG_MS = 5000
+FAULT_STOP_STEPS = 12  # [samples] consecutive controller faults (0.1 s) before a safe stop
+
+# ------------------------------------------------------------------------ telemetry
+TELEMETRY_EVERY = 120  # [samples] one line per second at 120 Hz
+TELEMETRY_UART = None  # None: print() to the USB REPL; or a dict like DXL_UART for a UART

@@ -1,0 +1,311 @@
+"""The ESP32 application: the paper's 120 Hz control loop on the rig (Fig. pipeline (B)).
+
+One period of ``App.run``, for sample k of the reference path:
+
+    raw = sensors.read()                     11 light-lace channels (ADC pins or serial)
+    l = normalise(raw, max_raw)              calibration maxima, clipped to [0, 1]
+    u = ctl.step(l, y_ref(k+1 .. k+N))       nlsoft.controller: u_k (2,) [rad]
+    bus.goal(servo.ticks(u))                 Dynamixel SYNC_WRITE to Goal Position
+    watchdog.feed(); telemetry every TELEMETRY_EVERY samples; sleep to the next period
+
+``main`` is the board's whole sequence: after a watchdog reset it only turns the torque
+off; otherwise it loads the model and path, starts the watchdog, calibrates when
+calibration.json is missing, moves to the start pose, tracks the path to its end (the
+path does not wrap around: the servos then hold its last command) and idles feeding the
+watchdog. FAULT_STOP_STEPS faulty steps in a row, or any exception (Ctrl-C too), make a
+safe stop: torque off on both servos, the loop does not resume.
+
+On the board MicroPython runs this file at boot as __main__; it starts ``main`` only when
+``sys.platform == "esp32"`` and config.AUTORUN, so the tests import it freely. Telemetry
+lines (docs/esp32.md, "Telemetry"), comma-separated:
+
+    START,<weights file>,<path name>,<N>,<steps>
+    T,<k>,<u1 rad>,<u2 rad>,<y_hat 0..2 mm>,<loop us>,<max loop us>,<fault or ->,
+      <sensor faults>,<reference faults>,<solver faults>,<overruns>
+    CAL,<max_raw 1..11>
+    STOP,<samples run>,<reason>
+"""
+
+import gc
+import math
+import sys
+from array import array
+
+import config
+import rig
+from nlsoft.backend import np
+from nlsoft.controller import Controller, ControllerConfig
+from nlsoft.model import W_SENSORS, load_model
+
+HOLD_FEED_US = 100000  # [us] watchdog feeding period while idling after a stop (our choice)
+
+
+class SetupError(Exception):
+    """A file on the flash is missing or wrong, or calibration failed; one-line message."""
+
+
+class ReferencePath:
+    """The reference path of path.json (written by ``nlsoft-min deploy``):
+
+        {"name": str, "dt_s": 1/120 [s], "u0_rad": (m,) start pose [rad],
+         "y0_mm": (n,) position at rest at the start pose [mm], "points_mm": (T, 3) [mm]}
+
+    Sample k of the loop uses points k+1 .. k+N (``window``), so T - 1 steps run; past the
+    end the last point repeats (as nlsoft_min.trajectories.Path.window). The points are
+    kept as float32 in one array (T*3,) to spare the ESP32's RAM.
+    """
+
+    def __init__(self, doc, file, rate_hz, N):
+        try:
+            name, dt_s = doc["name"], float(doc["dt_s"])
+            u0, y0, pts = doc["u0_rad"], doc["y0_mm"], doc["points_mm"]
+        except (KeyError, TypeError, ValueError):
+            raise SetupError(f"{file}: needs name, dt_s, u0_rad, y0_mm and points_mm") from None
+        if abs(dt_s * rate_hz - 1.0) > 1e-6:
+            raise SetupError(f"{file}: dt_s {dt_s!r} does not match RATE_HZ {rate_hz!r}")
+        self.u0_rad = _finite(u0, 2, file, "u0_rad")  # (m,)
+        self.y0_mm = _finite(y0, 3, file, "y0_mm")  # (n,)
+        if not isinstance(pts, list) or len(pts) < 2:
+            raise SetupError(f"{file}: points_mm must be a list of at least 2 points")
+        self.points = array("f")  # (T*3,) [mm]
+        for i, p in enumerate(pts):
+            self.points.extend(_finite(p, 3, file, f"points_mm[{i}]"))
+        self.name = name
+        self.n_points = len(pts)  # T
+        self.steps = self.n_points - 1
+        self.rows = [[0.0, 0.0, 0.0] for _ in range(N)]  # (N, 3) buffer of ``window``
+
+    def window(self, k):
+        """References for samples k+1 .. k+N, an array (N, 3) [mm]."""
+        last = self.n_points - 1
+        for j, row in enumerate(self.rows):
+            i = 3 * min(k + 1 + j, last)
+            row[0], row[1], row[2] = self.points[i], self.points[i + 1], self.points[i + 2]
+        return np.array(self.rows)
+
+
+def _finite(values, size, file, what):
+    """``values`` as a list of ``size`` finite floats, or SetupError naming it."""
+    try:
+        out = [float(v) for v in values]
+    except (TypeError, ValueError):
+        out = []
+    if len(out) != size or not all(math.isfinite(v) for v in out):
+        raise SetupError(f"{file}: {what} must be {size} finite numbers")
+    return out
+
+
+class Pacer:
+    """Periods of ``period_us`` on the wrap-around tick clock (ticks_add / ticks_diff).
+
+    ``wait`` sleeps until the next period starts. A step that ends late does not start a
+    burst of catch-up steps: the schedule restarts from now.
+    """
+
+    def __init__(self, clock, period_us):
+        self.clock = clock
+        self.period_us = period_us
+        self.next = clock.ticks_us()
+
+    def restart(self):
+        self.next = self.clock.ticks_us()
+
+    def wait(self):
+        c = self.clock
+        self.next = c.ticks_add(self.next, self.period_us)
+        late_us = c.ticks_diff(c.ticks_us(), self.next)
+        if late_us < 0:
+            c.sleep_us(-late_us)
+        else:
+            self.next = c.ticks_us()
+
+
+class App:
+    """The application on hardware ``hw`` (rig.Hardware) with settings ``cfg`` (config)."""
+
+    def __init__(self, cfg, hw):
+        self.cfg, self.hw = cfg, hw
+        storage = hw.storage
+        self.period_us = int(1000000 // cfg.RATE_HZ)  # [us] 8333 at 120 Hz
+        self.servo = rig.ServoMap(cfg.SERVO_ZERO_TICKS, cfg.SERVO_SIGN, cfg.SERVO_TICK_LIMITS)
+        model = load_model(storage.path(cfg.WEIGHTS_FILE))
+        self.ctl = Controller(model, ControllerConfig(**cfg.CONTROLLER))
+        self.path = ReferencePath(_read(storage, cfg.PATH_FILE), cfg.PATH_FILE, cfg.RATE_HZ,
+                                  self.ctl.config.N)
+        gc.collect()  # the parsed JSON of the path is garbage now
+        self.max_raw = None  # (w,) calibration maxima [raw units], None until calibrated
+        if storage.exists(cfg.CALIBRATION_FILE):
+            doc = _read(storage, cfg.CALIBRATION_FILE)
+            self.max_raw = _maxima(doc.get("max_raw") if isinstance(doc, dict) else None,
+                                   W_SENSORS, cfg.CALIBRATION_FILE)
+        self.l = [0.0] * W_SENSORS  # (w,) normalised sensors of the current sample
+        self.l_missing = [math.nan] * W_SENSORS  # no reading: the controller faults
+        self.pacer = Pacer(hw.clock, self.period_us)
+        self.k = 0  # samples run
+        self.overruns = 0  # steps that took longer than the period
+        self.stopped = None  # reason of the safe stop, None while running
+
+    # ------------------------------------------------------------------ calibration
+    def calibrate(self):
+        """The original rig's calibration: drive the servos through CALIBRATION_POSES_DEG
+        (a linear ramp of CALIBRATION_MOVE_S to each, then CALIBRATION_DWELL_S at it),
+        sampling at the loop rate, keep every channel's maximum and store them to
+        CALIBRATION_FILE. Returns max_raw (w,) [raw units]."""
+        cfg, hw = self.cfg, self.hw
+        w = W_SENSORS
+        hw.bus.torque(True)
+        hw.bus.moving_speed(cfg.START_MOVING_SPEED)
+        poses = [[math.radians(a) for a in pose] for pose in cfg.CALIBRATION_POSES_DEG]
+        n_move = max(1, round(cfg.CALIBRATION_MOVE_S * cfg.RATE_HZ))  # samples per ramp
+        n_dwell = max(1, round(cfg.CALIBRATION_DWELL_S * cfg.RATE_HZ))  # samples per pose
+        max_raw = [0.0] * w
+        reads = failed = 0
+        previous = poses[0]
+        self.pacer.restart()
+        for pose in poses:
+            for j in range(n_move + n_dwell):
+                a = min(1.0, (j + 1) / n_move)  # ramp fraction
+                hw.bus.goal(self.servo.ticks([p + a * (q - p) for p, q in zip(previous, pose)]))
+                raw = hw.sensors.read()
+                reads += 1
+                if raw is None:
+                    failed += 1
+                else:
+                    for i in range(w):
+                        if raw[i] > max_raw[i]:  # NaN compares False: skipped
+                            max_raw[i] = float(raw[i])
+                hw.watchdog.feed()
+                self.pacer.wait()
+            previous = pose
+        if 2 * failed > reads:
+            raise SetupError(f"calibration: {failed} of {reads} sensor reads failed; nothing "
+                             "stored")
+        dead = [i + 1 for i in range(w) if not max_raw[i] > 0.0]
+        if dead:
+            raise SetupError(f"calibration: channel(s) {dead} never read above 0 (check the "
+                             "wiring); nothing stored")
+        hw.storage.write_json(cfg.CALIBRATION_FILE, {
+            "max_raw": max_raw, "source": cfg.SENSOR_SOURCE, "reads": reads,
+            "failed_reads": failed, "poses_deg": [list(p) for p in cfg.CALIBRATION_POSES_DEG]})
+        hw.emit("CAL," + ",".join(f"{v:g}" for v in max_raw))
+        self.max_raw = max_raw
+        return max_raw
+
+    # ------------------------------------------------------------------ the loop
+    def start(self):
+        """Torque on, move to the path's start pose u0 at START_MOVING_SPEED, settle
+        START_SETTLE_S while reading the sensors, then reset the controller at (u0, y0)."""
+        cfg, hw = self.cfg, self.hw
+        if self.max_raw is None:
+            raise SetupError(f"{cfg.CALIBRATION_FILE} missing: calibrate first")
+        hw.bus.torque(True)
+        hw.bus.moving_speed(cfg.START_MOVING_SPEED)
+        hw.bus.goal(self.servo.ticks(self.path.u0_rad))
+        self.pacer.restart()
+        raw = None
+        for _ in range(max(1, round(cfg.START_SETTLE_S * cfg.RATE_HZ))):
+            raw = hw.sensors.read()
+            hw.watchdog.feed()
+            self.pacer.wait()
+        if raw is None:
+            raise SetupError(f"no sensor reading at the start pose (SENSOR_SOURCE "
+                             f"{cfg.SENSOR_SOURCE!r})")
+        hw.bus.moving_speed(cfg.CONTROL_MOVING_SPEED)
+        self.ctl.reset(self.path.u0_rad, self.path.y0_mm)
+        hw.emit(f"START,{cfg.WEIGHTS_FILE},{self.path.name},{self.ctl.config.N},"
+                f"{self.path.steps}")
+
+    def run(self):
+        """One control step per period from sample 0 until the path ends ("end of path")
+        or FAULT_STOP_STEPS faulty steps in a row made a safe stop ("fault: <kind>");
+        returns that reason."""
+        cfg, hw, ctl, clock = self.cfg, self.hw, self.ctl, self.hw.clock
+        faulty = 0  # faulty steps in a row
+        loop_max_us = 0
+        self.pacer.restart()
+        for k in range(self.path.steps):
+            t0 = clock.ticks_us()
+            raw = hw.sensors.read()
+            l = self.l_missing if raw is None else rig.normalise(raw, self.max_raw, self.l)
+            u = ctl.step(l, self.path.window(k))  # (m,) [rad]
+            hw.bus.goal(self.servo.ticks(u))
+            hw.watchdog.feed()
+            loop_us = clock.ticks_diff(clock.ticks_us(), t0)
+            self.k = k + 1
+            if loop_us > self.period_us:
+                self.overruns += 1
+            loop_max_us = max(loop_max_us, loop_us)
+            faulty = faulty + 1 if ctl.fault is not None else 0
+            if self.k % cfg.TELEMETRY_EVERY == 0:
+                self.telemetry(k, u, loop_us, loop_max_us)
+                loop_max_us = 0
+            if faulty >= cfg.FAULT_STOP_STEPS:
+                self.stopped = safe_stop(hw, self.k, "fault: " + ctl.fault)
+                return self.stopped
+            self.pacer.wait()
+        return "end of path"
+
+    def telemetry(self, k, u, loop_us, loop_max_us):
+        ctl = self.ctl
+        y, n = ctl.y_hat, ctl.fault_counts
+        self.hw.emit(f"T,{k},{float(u[0]):.5f},{float(u[1]):.5f},{float(y[0]):.3f},"
+                     f"{float(y[1]):.3f},{float(y[2]):.3f},{loop_us},{loop_max_us},"
+                     f"{ctl.fault or '-'},{n['sensors']},{n['reference']},{n['solver']},"
+                     f"{self.overruns}")
+
+
+def safe_stop(hw, k, reason):
+    """Torque off on every servo and say why; returns ``reason``."""
+    hw.bus.torque(False)
+    hw.emit(f"STOP,{k},{reason}")
+    return reason
+
+
+def hold(hw, max_s=None):
+    """Idle after the loop: feed the watchdog every HOLD_FEED_US, for ever (max_s [s]:
+    for the tests)."""
+    clock = hw.clock
+    t0 = clock.ticks_us()
+    while max_s is None or clock.ticks_diff(clock.ticks_us(), t0) < max_s * 1e6:
+        hw.watchdog.feed()
+        clock.sleep_us(HOLD_FEED_US)
+
+
+def main(cfg, hw, hold_s=None):
+    """The board's sequence (module docstring); returns why the loop ended."""
+    if hw.reset_by_watchdog:  # the loop hung: do not start again, leave the REPL free
+        return safe_stop(hw, 0, "watchdog reset")
+    app = None
+    try:
+        app = App(cfg, hw)
+        hw.watchdog.start(cfg.WATCHDOG_MS)
+        if app.max_raw is None:
+            app.calibrate()
+        app.start()
+        reason = app.run()
+        hold(hw, hold_s)
+    except BaseException as e:  # Ctrl-C too: the servos must not keep pulling
+        safe_stop(hw, app.k if app is not None else 0, f"exception: {e!r}")
+        raise
+    return reason
+
+
+def _read(storage, name):
+    try:
+        return storage.read_json(name)
+    except OSError:
+        raise SetupError(f"{name}: missing on the flash (run nlsoft-min deploy)") from None
+    except ValueError:
+        raise SetupError(f"{name}: not valid JSON") from None
+
+
+def _maxima(values, w, file):
+    """Calibration maxima: w finite numbers > 0, or SetupError naming the file."""
+    out = _finite(values if isinstance(values, list) else [], w, file, "max_raw")
+    if not all(v > 0.0 for v in out):
+        raise SetupError(f"{file}: max_raw must be > 0 for every channel")
+    return out
+
+
+if sys.platform == "esp32" and config.AUTORUN:
+    main(config, rig.board(config))

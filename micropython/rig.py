@@ -1,0 +1,355 @@
+"""The rig's hardware for the ESP32 application (main.py): light-lace sensors, the
+Dynamixel bus, the clock, the watchdog and the flash.
+
+Each class takes the hardware objects it drives (ADC channels, a UART, a pin) or imports
+``machine`` only when it is built on the board (``board``), so the whole application runs
+in the tests on simulated pins, UARTs and clocks, under CPython and under MicroPython
+(tests/test_esp32_app.py).
+
+Dynamixel Protocol 1.0 (ROBOTIS e-Manual, "Protocol 1.0", Instruction Packet, Sync Write):
+
+    packet   = 0xFF 0xFF ID LEN INSTR P1 .. PN CHKSUM,    LEN = N + 2
+    CHKSUM   = ~(ID + LEN + INSTR + P1 + ... + PN) & 0xFF
+    SYNC_WRITE: ID = 0xFE (broadcast), INSTR = 0x83, P1 = start address, P2 = L data bytes
+             per servo, then [servo id, byte 1 .. byte L] per servo; LEN = (L + 1) n + 4.
+
+A broadcast gets no status packet back (same page), so this application only ever writes
+to the bus. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on,
+0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 0.29 deg a
+tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick,
+0 = the motor's full speed without speed control).
+"""
+
+import math
+
+INSTR_SYNC_WRITE = 0x83  # Protocol 1.0 Sync Write
+BROADCAST_ID = 0xFE  # Protocol 1.0 broadcast ID
+ADDR_TORQUE_ENABLE = 24  # RX-64 control table, 1 byte
+ADDR_GOAL_POSITION = 30  # RX-64 control table, 2 bytes
+ADDR_MOVING_SPEED = 32  # RX-64 control table, 2 bytes
+TICKS_MAX = 1023  # RX-64 Goal Position range 0 .. 1023 [ticks]
+TICKS_PER_RAD = TICKS_MAX / math.radians(300.0)  # 1023 ticks over 300 deg: 195.4 [ticks/rad]
+UART_BITS_PER_BYTE = 10  # 8 data bits, 1 start, 1 stop, no parity (RX-64 "Protocol Type")
+
+
+# ------------------------------------------------------------------------ Protocol 1.0
+def checksum(body):
+    """~(ID + LEN + INSTR + P1 + ... + PN) & 0xFF for ``body`` = [ID, LEN, INSTR, P...]."""
+    return ~sum(body) & 0xFF
+
+
+def sync_write_packet(start_addr, data_len, items):
+    """SYNC_WRITE instruction packet (bytes): ``items`` = [(servo id, [L data bytes]), ...]."""
+    params = [start_addr, data_len]
+    for servo_id, data in items:
+        if len(data) != data_len:
+            raise ValueError(f"servo {servo_id}: {len(data)} data bytes, expected {data_len}")
+        params.append(servo_id)
+        params.extend(data)
+    body = [BROADCAST_ID, len(params) + 2, INSTR_SYNC_WRITE] + params
+    return bytes([0xFF, 0xFF] + body + [checksum(body)])
+
+
+def u16_le(value):
+    """A 2-byte control-table value as [low byte, high byte] (Protocol 1.0 is little endian)."""
+    return [value & 0xFF, (value >> 8) & 0xFF]
+
+
+class ServoMap:
+    """Command u [rad] -> RX-64 goal position [ticks], per servo i:
+
+        ticks_i = clip(round(zero_ticks_i + sign_i u_i TICKS_PER_RAD), lo_i, hi_i)
+
+    zero_ticks (m,) goal at u = 0 [ticks]; sign (m,) +1 or -1; tick_limits (m,) (lo, hi)
+    [ticks]. Rounding is half up (floor(x + 0.5)), the same in CPython and MicroPython.
+    A non-finite u raises ValueError (floor of NaN) or OverflowError (of Inf).
+    """
+
+    def __init__(self, zero_ticks, sign, tick_limits):
+        for lo, hi in tick_limits:
+            if not 0 <= lo < hi <= TICKS_MAX:
+                raise ValueError(f"tick limits ({lo}, {hi}) outside 0 .. {TICKS_MAX}")
+        self.zero_ticks = tuple(zero_ticks)
+        self.sign = tuple(sign)
+        self.tick_limits = tuple(tuple(lim) for lim in tick_limits)
+
+    def ticks(self, u_rad):
+        """Goal positions [ticks] (list of m ints) for the command u_rad (m,) [rad]."""
+        out = []
+        for i in range(len(self.zero_ticks)):
+            x = self.zero_ticks[i] + self.sign[i] * float(u_rad[i]) * TICKS_PER_RAD
+            t = math.floor(x + 0.5)
+            lo, hi = self.tick_limits[i]
+            out.append(lo if t < lo else hi if t > hi else t)
+        return out
+
+
+class DynamixelBus:
+    """Servos on a half-duplex Dynamixel bus: SYNC_WRITE packets through ``uart``.
+
+    dir_pin high while transmitting (e-Manual "Communication Circuit": DIRECTION485 high
+    sends TxD to D+/D-), then, once ``uart.flush()`` returns (all bytes handed to the
+    line) and one more character time for the last stop bit, low again.
+    """
+
+    def __init__(self, uart, dir_pin, servo_ids, baudrate, clock):
+        self.uart = uart
+        self.dir_pin = dir_pin
+        self.servo_ids = tuple(servo_ids)
+        self.char_us = (UART_BITS_PER_BYTE * 1000000 + baudrate - 1) // baudrate  # [us]
+        self.clock = clock
+        self.packets = 0  # packets sent
+
+    def send(self, packet):
+        self.dir_pin.value(1)
+        self.uart.write(packet)
+        self.uart.flush()
+        self.clock.sleep_us(self.char_us)
+        self.dir_pin.value(0)
+        self.packets += 1
+
+    def goal(self, ticks):
+        """Goal Position (address 30) of every servo, ticks (m,) [ticks], in one packet."""
+        self.send(sync_write_packet(ADDR_GOAL_POSITION, 2,
+                                    [(i, u16_le(t)) for i, t in zip(self.servo_ids, ticks)]))
+
+    def torque(self, on):
+        """Torque Enable (address 24) of every servo: 1 on, 0 off."""
+        self.send(sync_write_packet(ADDR_TORQUE_ENABLE, 1,
+                                    [(i, [1 if on else 0]) for i in self.servo_ids]))
+
+    def moving_speed(self, speed):
+        """Moving Speed (address 32) of every servo [0.111 rpm]; 0 = no speed control."""
+        self.send(sync_write_packet(ADDR_MOVING_SPEED, 2,
+                                    [(i, u16_le(speed)) for i in self.servo_ids]))
+
+
+# ------------------------------------------------------------------------ sensors
+def normalise(raw, max_raw, out):
+    """l_i = raw_i / max_raw_i clipped to [0, 1], written into ``out`` (w,) and returned.
+
+    The authors' normalisation (FACTS.md): each channel over its calibration maximum. A
+    non-finite raw value becomes NaN, which the controller rejects as a sensor fault.
+    """
+    for i in range(len(out)):
+        v = raw[i] / max_raw[i]
+        if not math.isfinite(v):
+            v = math.nan
+        elif v < 0.0:
+            v = 0.0
+        elif v > 1.0:
+            v = 1.0
+        out[i] = v
+    return out
+
+
+class AdcSensors:
+    """The w light-lace channels on ESP32 ADC pins: ``read()`` -> w raw values
+    [read_u16 counts, 0 .. 65535: the 12-bit sample scaled to 16 bits], or None when a
+    channel cannot be read (the ESP32's ADC2 raises OSError while Wi-Fi is on)."""
+
+    def __init__(self, adcs):
+        self.adcs = list(adcs)
+        self.raw = [0] * len(self.adcs)
+
+    def read(self):
+        try:
+            for i, adc in enumerate(self.adcs):
+                self.raw[i] = adc.read_u16()
+        except OSError:
+            return None
+        return self.raw
+
+
+class SerialSensors:
+    """The w channels from a separate sensor board, as on the original rig: one ASCII line
+    per sample, w decimal numbers separated by commas, ending in "\\n" (a "\\r" before it
+    is ignored), e.g. ``812,1033,977,...`` (any raw unit; calibration divides it out).
+
+    ``read()`` drains the UART and returns the newest complete line's w values. With no
+    new line it returns the previous ones for up to ``max_stale_reads`` reads in a row
+    (the sensor board's clock is not locked to ours), then None: the stream is gone. A
+    malformed newest line (not w numbers) also gives None. Bytes without a newline
+    beyond ``max_line_bytes`` are dropped.
+    """
+
+    def __init__(self, uart, w, max_stale_reads, max_line_bytes=256):
+        self.uart = uart
+        self.w = w
+        self.max_stale_reads = max_stale_reads
+        self.max_line_bytes = max_line_bytes
+        self.buf = b""
+        self.values = None  # the newest line's values, or None
+        self.stale = 0  # reads since the newest line arrived
+
+    def read(self):
+        n = self.uart.any()
+        if n:
+            chunk = self.uart.read(n)
+            if chunk:
+                self.buf += chunk
+        newest = None
+        while True:
+            end = self.buf.find(b"\n")
+            if end < 0:
+                break
+            newest = self.buf[:end]
+            self.buf = self.buf[end + 1:]
+        if len(self.buf) > self.max_line_bytes:
+            self.buf = b""
+        if newest is not None:
+            self.values = self._parse(newest)
+            self.stale = 0
+        else:
+            self.stale += 1
+            if self.stale > self.max_stale_reads:
+                self.values = None
+        return self.values
+
+    def _parse(self, line):
+        fields = line.decode().strip().split(",")
+        if len(fields) != self.w:
+            return None
+        try:
+            return [float(f) for f in fields]
+        except ValueError:
+            return None
+
+
+# ------------------------------------------------------------------------ board services
+class Clock:
+    """time.ticks_us / ticks_diff / ticks_add / sleep_us: wrap-around microsecond ticks."""
+
+    def __init__(self):
+        import time
+
+        self.time = time
+
+    def ticks_us(self):
+        return self.time.ticks_us()
+
+    def ticks_diff(self, a, b):
+        return self.time.ticks_diff(a, b)
+
+    def ticks_add(self, a, delta):
+        return self.time.ticks_add(a, delta)
+
+    def sleep_us(self, us):
+        self.time.sleep_us(us)
+
+
+class Watchdog:
+    """machine.WDT once ``start``ed, when the firmware has one; ``feed`` before it expires.
+
+    On the ESP32 it cannot be stopped again (docs/esp32.md, "Stopping")."""
+
+    def __init__(self):
+        self.wdt = None
+
+    def start(self, timeout_ms):
+        import machine
+
+        if hasattr(machine, "WDT"):
+            self.wdt = machine.WDT(timeout=timeout_ms)
+
+    def feed(self):
+        if self.wdt is not None:
+            self.wdt.feed()
+
+
+class Storage:
+    """JSON files on the flash, relative to ``root`` (the board's current folder: "")."""
+
+    def __init__(self, root=""):
+        self.root = root
+
+    def path(self, name):
+        return self.root + "/" + name if self.root else name
+
+    def exists(self, name):
+        import os
+
+        try:
+            os.stat(self.path(name))
+            return True
+        except OSError:
+            return False
+
+    def read_json(self, name):
+        import json
+
+        with open(self.path(name)) as f:
+            return json.load(f)
+
+    def write_json(self, name, doc):
+        """Write through a temporary file, so a reset mid-write keeps the old file."""
+        import json
+        import os
+
+        tmp = self.path(name + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(doc, f)
+        try:
+            os.rename(tmp, self.path(name))
+        except OSError:  # file systems whose rename does not replace (FAT)
+            os.remove(self.path(name))
+            os.rename(tmp, self.path(name))
+
+
+class UartTelemetry:
+    """Telemetry lines to a UART instead of print(): ``emit(line)`` writes line + "\\n"."""
+
+    def __init__(self, uart):
+        self.uart = uart
+
+    def __call__(self, line):
+        self.uart.write(line + "\n")
+
+
+class Hardware:
+    """What main.App drives: sensors (``read()``), bus (DynamixelBus), clock (Clock),
+    watchdog (Watchdog), storage (Storage), emit (callable taking a telemetry line) and
+    reset_by_watchdog (bool: this boot follows a watchdog reset)."""
+
+    def __init__(self, sensors, bus, clock, watchdog, storage, emit, reset_by_watchdog=False):
+        self.sensors = sensors
+        self.bus = bus
+        self.clock = clock
+        self.watchdog = watchdog
+        self.storage = storage
+        self.emit = emit
+        self.reset_by_watchdog = reset_by_watchdog
+
+
+def _uart(machine, settings, **extra):
+    return machine.UART(settings["id"], baudrate=settings["baudrate"], tx=settings["tx"],
+                        rx=settings["rx"], **extra)
+
+
+def board(cfg):
+    """The real hardware on an ESP32, from the settings module ``cfg`` (config.py)."""
+    import machine
+    from nlsoft.model import W_SENSORS
+
+    clock = Clock()
+    if cfg.SENSOR_SOURCE == "adc":
+        if len(cfg.ADC_PINS) != W_SENSORS:
+            raise ValueError(f"ADC_PINS: {len(cfg.ADC_PINS)} pins, the model reads {W_SENSORS}")
+        adcs = []
+        for pin in cfg.ADC_PINS:
+            adc = machine.ADC(machine.Pin(pin))
+            adc.atten(getattr(machine.ADC, cfg.ADC_ATTEN))
+            adcs.append(adc)
+        sensors = AdcSensors(adcs)
+    elif cfg.SENSOR_SOURCE == "serial":
+        sensors = SerialSensors(_uart(machine, cfg.SENSOR_UART, timeout=0, rxbuf=1024),
+                                W_SENSORS, cfg.SENSOR_MAX_STALE_READS)
+    else:
+        raise ValueError(f"SENSOR_SOURCE {cfg.SENSOR_SOURCE!r}: choose 'adc' or 'serial'")
+    bus = DynamixelBus(_uart(machine, cfg.DXL_UART),
+                       machine.Pin(cfg.DXL_DIR_PIN, machine.Pin.OUT, value=0),
+                       cfg.SERVO_IDS, cfg.DXL_UART["baudrate"], clock)
+    emit = print if cfg.TELEMETRY_UART is None else UartTelemetry(
+        _uart(machine, cfg.TELEMETRY_UART))
+    return Hardware(sensors, bus, clock, Watchdog(), Storage(""), emit,
+                    machine.reset_cause() == machine.WDT_RESET)

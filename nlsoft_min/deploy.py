@@ -1,0 +1,230 @@
+"""``nlsoft-min deploy``: the ESP32 application onto a board, with mpremote (docs/esp32.md).
+
+The board's file system after a deploy:
+
+    :main.py :rig.py          micropython/, unchanged
+    :config.py                micropython/config.py with its WEIGHTS_FILE line set
+    :nlsoft/*.py              micropython/nlsoft/ (``--mpy``: *.mpy from mpy-cross)
+    :weights/NAME.json        the chosen weights file
+    :path.json                the reference path, trajectories.make(name, neutral)
+
+path.json holds dt_s [s], u0_rad (2,) the start pose, y0_mm (3,) the neutral point (the
+end effector's position at rest at u0) and points_mm (T, 3). The neutral point is the
+twin's unless ``--neutral-mm`` gives the one measured on the rig; the twin's is found as
+in experiments.run_path: SETTLE_S at rest at u0, the mean of the last NEUTRAL_SAMPLES
+motion-capture samples (seed 0). Every point must lie in the model's output range, where
+the controller accepts references (controller.Controller.step).
+
+The files are first staged in a local folder (``--stage``, default build/esp32 in the
+repository), then copied with mpremote, one call per line of ``commands``; ``--mpy``
+compiles the nlsoft package with ``mpy-cross -march=xtensawin`` (the ESP32's Xtensa
+LX6) into the staging folder and first removes :nlsoft from the board, since MicroPython
+imports a stale X.py before a new X.mpy. main.py is copied last, so a deploy that breaks
+off leaves the old main.py. ``--dry-run`` prints the files and commands and touches
+nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import shutil
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nlsoft_min.errors import InputError
+from nlsoft_min.experiments import NEUTRAL_SAMPLES, SETTLE_S
+from nlsoft_min.model import ARCHITECTURES, load_model
+from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
+from nlsoft_min.trajectories import make
+
+ROOT = Path(__file__).resolve().parent.parent  # the repository
+MICROPYTHON_DIR = ROOT / "micropython"
+WEIGHTS_DIR = ROOT / "weights"
+STAGE_DIR = ROOT / "build" / "esp32"
+STAGE_MARKER = ".nlsoft-deploy"  # marks a staging folder this module may clear
+APP_FILES = ("rig.py", "config.py", "main.py")  # from micropython/, main.py last
+U0_DEG = tuple(np.rad2deg(PlantParams().u_start_rad))  # the twin's start pose (-70, -50) deg
+WEIGHTS_LINE = re.compile(r"^WEIGHTS_FILE = .*$", re.MULTILINE)
+MPREMOTE_HELP = 'mpremote is not installed: pip install -e ".[deploy]"'
+MPY_CROSS_HELP = 'mpy-cross is not installed: pip install -e ".[deploy]"'
+TWIN_SEED = 0  # noise seed of the twin whose neutral point path.json uses by default
+
+
+@dataclass
+class Plan:
+    """What a deploy writes and runs.
+
+    files     [(board path, what it is)] in copy order
+    staged    {path relative to the stage folder: text or source Path}
+    compile   mpy-cross command lines (``--mpy``), run before the copies
+    commands  mpremote command lines, in order
+    optional  indices into ``commands`` whose failure is fine (removing a missing folder)
+    """
+
+    stage: Path
+    files: list = field(default_factory=list)
+    staged: dict = field(default_factory=dict)
+    compile: list = field(default_factory=list)
+    commands: list = field(default_factory=list)
+    optional: set = field(default_factory=set)
+
+
+def twin_neutral_mm(u0_rad, seed=TWIN_SEED) -> np.ndarray:
+    """The twin's neutral point (3,) [mm] at the start pose u0_rad (2,) [rad]."""
+    params = PlantParams(u_start_rad=np.asarray(u0_rad, float))
+    plant = SoftActuator(params, seed=seed)
+    plant.reset()
+    recent = [plant.step(params.u_start_rad).position_mm
+              for _ in range(int(round(SETTLE_S / DT_S)))]
+    return np.mean(recent[-NEUTRAL_SAMPLES:], axis=0)
+
+
+def weights_file(name: str) -> Path:
+    """A shipped model name (fc, gru, lstm) or a weights file, checked to exist."""
+    path = WEIGHTS_DIR / f"{name}.json" if name in ARCHITECTURES else Path(name)
+    if not path.is_file():
+        raise InputError(f"--weights {name}: no such weights file (shipped: "
+                         f"{', '.join(ARCHITECTURES)}, or a FILE.json)")
+    return path
+
+
+def path_doc(model, name, neutral_mm, u0_rad, seconds=None, neutral_from="twin") -> dict:
+    """path.json's content (main.ReferencePath): the path ``name`` around neutral_mm (3,)
+    [mm], started at u0_rad (2,) [rad]; InputError if it leaves the model's output range."""
+    try:
+        path = make(name, neutral_mm, seconds)
+    except InputError:  # an unknown name or a bad CSV file, already one line
+        raise
+    except ValueError as e:  # a bad neutral point or length
+        raise InputError(f"path {name!r}: {e}") from None
+    lo, hi = model.y_offset - model.y_scale, model.y_offset + model.y_scale  # (3,) [mm]
+    for what, y in (("neutral point", np.asarray(neutral_mm, float)[None, :]),
+                    (f"path {name!r}", path.positions_mm)):
+        out = np.flatnonzero(np.any((y < lo) | (y > hi), axis=1))
+        if out.size:
+            raise InputError(f"{what} leaves the model's workspace at {y[out[0]].round(2)} "
+                             f"mm (range {lo.round(2)} .. {hi.round(2)} mm): the controller "
+                             "would refuse it; check --neutral-mm")
+    return {"name": path.name, "dt_s": path.dt_s, "u0_rad": [float(v) for v in u0_rad],
+            "y0_mm": [float(v) for v in neutral_mm], "neutral_from": neutral_from,
+            "points_mm": [[round(float(v), 4) for v in row] for row in path.positions_mm]}
+
+
+def config_text(board_weights: str) -> str:
+    """micropython/config.py with WEIGHTS_FILE = board_weights."""
+    text = (MICROPYTHON_DIR / "config.py").read_text()
+    if len(WEIGHTS_LINE.findall(text)) != 1:
+        raise InputError(f"{MICROPYTHON_DIR / 'config.py'}: needs exactly one "
+                         "'WEIGHTS_FILE = ...' line")
+    return WEIGHTS_LINE.sub(f"WEIGHTS_FILE = {json.dumps(board_weights)}  # set by nlsoft-min "
+                            "deploy", text)
+
+
+def plan(port, weights="gru", path="eight", neutral_mm=None, u0_deg=None, seconds=None,
+         mpy=False, stage=None) -> Plan:
+    """Check every input and build the Plan; nothing is written. u0_deg (2,) [deg]: the
+    start pose, default U0_DEG; neutral_mm (3,) [mm]: default the twin's."""
+    package = MICROPYTHON_DIR / "nlsoft"
+    modules = sorted(package.glob("*.py"))
+    if not modules or not all((MICROPYTHON_DIR / f).is_file() for f in APP_FILES):
+        raise InputError(f"{MICROPYTHON_DIR}: the ESP32 application is missing (deploy runs "
+                         "from a checkout of the repository)")
+    source = weights_file(weights)
+    model = load_model(source)
+    u0_rad = np.deg2rad(np.asarray(U0_DEG if u0_deg is None else u0_deg, float))
+    if u0_rad.shape != (2,) or not np.all(np.isfinite(u0_rad)):
+        raise InputError(f"--u0-deg {u0_deg}: expected 2 finite angles [deg]")
+    if neutral_mm is None:
+        neutral, neutral_from = twin_neutral_mm(u0_rad), f"twin (seed {TWIN_SEED})"
+    else:
+        neutral, neutral_from = np.asarray(neutral_mm, float), "measured (--neutral-mm)"
+    doc = path_doc(model, path, neutral, u0_rad, seconds, neutral_from)
+
+    stage = Path(stage) if stage is not None else STAGE_DIR
+    p = Plan(stage)
+    board_weights = f"weights/{source.name}"
+    for m in modules:
+        name = f"nlsoft/{m.stem}.mpy" if mpy else f"nlsoft/{m.name}"
+        p.files.append((f":{name}", str(m)))
+        if mpy:
+            p.compile.append(["mpy-cross", "-march=xtensawin", "-o", str(stage / name), str(m)])
+        else:
+            p.staged[name] = m
+    p.files.append((f":{board_weights}", str(source)))
+    p.staged[board_weights] = source
+    text = {"config.py": config_text(board_weights), "path.json": json.dumps(doc) + "\n"}
+    described = {"config.py": f"{MICROPYTHON_DIR / 'config.py'} (WEIGHTS_FILE = "
+                              f"{json.dumps(board_weights)})",
+                 "path.json": f"{doc['name']}, {len(doc['points_mm'])} points, neutral "
+                              f"{np.round(neutral, 3).tolist()} mm from the {neutral_from}"}
+    for name in ("path.json",) + APP_FILES:
+        p.files.append((f":{name}", described.get(name, str(MICROPYTHON_DIR / name))))
+        p.staged[name] = text.get(name, MICROPYTHON_DIR / name)
+
+    def mpremote(*args):
+        p.commands.append(["mpremote", "connect", port, "fs", *args])
+
+    if mpy:
+        p.optional.add(len(p.commands))
+        mpremote("rm", "-r", ":nlsoft")
+    mpremote("cp", "-r", str(stage / "nlsoft"), ":")
+    mpremote("cp", "-r", str(stage / "weights"), ":")
+    for name in ("path.json",) + APP_FILES:
+        mpremote("cp", str(stage / name), f":{name}")
+    return p
+
+
+def describe(p: Plan) -> str:
+    """The dry run's text: the files, then every command, one per line."""
+    lines = [f"files (staged in {p.stage}):"]
+    lines += [f"  {board} <- {what}" for board, what in p.files]
+    lines.append("commands:")
+    lines += [shlex.join(c) for c in p.compile + p.commands]
+    return "\n".join(lines) + "\n"
+
+
+def write_stage(p: Plan) -> None:
+    """Fill the staging folder (cleared first if an earlier deploy made it)."""
+    if p.stage.exists():
+        if not p.stage.is_dir() or (any(p.stage.iterdir())
+                                    and not (p.stage / STAGE_MARKER).is_file()):
+            raise InputError(f"--stage {p.stage}: exists and was not made by nlsoft-min "
+                             "deploy; choose an empty or new folder")
+        shutil.rmtree(p.stage)
+    for name, content in {STAGE_MARKER: "", **p.staged}.items():
+        target = p.stage / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, Path):
+            shutil.copyfile(content, target)
+        else:
+            target.write_text(content)
+    (p.stage / "nlsoft").mkdir(exist_ok=True)
+
+
+def execute(p: Plan, dry_run=False, echo=print) -> None:
+    """``echo`` the plan (``describe``); unless dry_run, stage the files and run every
+    command, a failing one ending the deploy. Missing tools fail before anything."""
+    if not dry_run:
+        if shutil.which("mpremote") is None:
+            raise InputError(MPREMOTE_HELP)
+        if p.compile and shutil.which("mpy-cross") is None:
+            raise InputError(MPY_CROSS_HELP)
+    echo(describe(p), end="")
+    if dry_run:
+        return
+    write_stage(p)
+    for cmd in p.compile:
+        _run(cmd)
+    for i, cmd in enumerate(p.commands):
+        _run(cmd, may_fail=i in p.optional)
+
+
+def _run(cmd, may_fail=False) -> None:
+    done = subprocess.run(cmd)
+    if done.returncode != 0 and not may_fail:
+        raise InputError(f"{shlex.join(cmd)}: failed (exit status {done.returncode})")

@@ -1,0 +1,182 @@
+"""Simulated ESP32 hardware for the application's tests (tests/test_esp32_app.py).
+
+This file runs on the "board" side: copied next to micropython/main.py and rig.py and
+run under CPython and under the real MicroPython interpreter (nlsoft_min.mpvm), so it
+uses only what both offer. The fakes share one Recorder, which logs the pin and UART
+traffic in order; ``Recorder.dump`` prints it as one JSON line for the test to check.
+"""
+
+import json
+
+import config
+import rig
+from nlsoft.model import W_SENSORS
+
+TICKS_PERIOD = 1 << 30  # MicroPython's time.ticks_us wraps at 2**30 on the ESP32 port
+TICKS_HALF = TICKS_PERIOD // 2
+
+
+class Recorder:
+    """events: "pin1", "write", "flush", "sleep:<us>" (bus sleeps only), "pin0" in order;
+    packets: every UART write to the bus as a list of byte values; lines: telemetry."""
+
+    def __init__(self):
+        self.events = []
+        self.packets = []
+        self.lines = []
+        self.feeds = 0
+        self.wdt_timeout_ms = None
+
+    def emit(self, line):
+        self.lines.append(line)
+
+    def dump(self, **extra):
+        doc = {"events": self.events, "packets": self.packets, "lines": self.lines,
+               "feeds": self.feeds, "wdt_timeout_ms": self.wdt_timeout_ms}
+        doc.update(extra)
+        print(json.dumps(doc))
+
+
+class FakeClock:
+    """Wrap-around microsecond ticks that move only when told: sleep_us and ``advance``."""
+
+    def __init__(self, start_us, recorder=None):
+        self.now = start_us % TICKS_PERIOD
+        self.recorder = recorder  # logs sleeps while ``log_sleeps`` is set
+        self.log_sleeps = False
+
+    def ticks_us(self):
+        return self.now
+
+    def ticks_add(self, a, delta):
+        return (a + delta) % TICKS_PERIOD
+
+    def ticks_diff(self, a, b):
+        return (a - b + TICKS_HALF) % TICKS_PERIOD - TICKS_HALF
+
+    def sleep_us(self, us):
+        if self.log_sleeps:
+            self.recorder.events.append("sleep:" + str(us))
+        self.advance(us)
+
+    def advance(self, us):
+        self.now = (self.now + us) % TICKS_PERIOD
+
+
+class FakePin:
+    def __init__(self, recorder):
+        self.recorder = recorder
+
+    def value(self, v):
+        self.recorder.events.append("pin" + str(v))
+
+
+class FakeBusUart:
+    """The Dynamixel UART: records writes; keeps the last goal [ticks] per servo id."""
+
+    def __init__(self, recorder):
+        self.recorder = recorder
+        self.goal = {}
+
+    def write(self, data):
+        self.recorder.events.append("write")
+        self.recorder.packets.append(list(data))
+        if data[4] == rig.INSTR_SYNC_WRITE and data[5] == rig.ADDR_GOAL_POSITION:
+            for j in range(7, len(data) - 1, 3):
+                self.goal[data[j]] = data[j + 1] + 256 * data[j + 2]
+
+    def flush(self):
+        self.recorder.events.append("flush")
+
+
+class FakeWatchdog:
+    def __init__(self, recorder):
+        self.recorder = recorder
+
+    def start(self, timeout_ms):
+        self.recorder.wdt_timeout_ms = timeout_ms
+
+    def feed(self):
+        self.recorder.feeds += 1
+
+
+class Feed:
+    """Raw values for the fake ADC channels, one row per read of all w channels.
+
+    rows: played in order, the last one repeated; or, without rows, channel i reads
+    base[i] + gain[i] * (goal of servo 1 [ticks]), so calibration maxima depend on the
+    poses driven. Every read costs work_us of fake time (slow_us[read index] instead, if
+    given); from read index ``fail_from`` on, reading raises OSError.
+    """
+
+    def __init__(self, clock, uart, rows=None, base=None, gain=None, work_us=0, slow_us=None,
+                 fail_from=None):
+        self.clock, self.uart = clock, uart
+        self.rows, self.base, self.gain = rows, base, gain
+        self.work_us = work_us
+        self.slow_us = slow_us or {}
+        self.fail_from = fail_from
+        self.reads = 0
+
+    def value(self, i):
+        if i == 0:
+            self.clock.advance(self.slow_us.get(self.reads, self.work_us))
+            self.reads += 1
+        r = self.reads - 1
+        if self.fail_from is not None and r >= self.fail_from:
+            raise OSError(116)  # ETIMEDOUT, as the ESP32's ADC2 while Wi-Fi is on
+        if self.rows is not None:
+            return self.rows[min(r, len(self.rows) - 1)][i]
+        return self.base[i] + self.gain[i] * self.uart.goal.get(config.SERVO_IDS[0], 0)
+
+
+class FakeAdc:
+    def __init__(self, feed, i):
+        self.feed, self.i = feed, i
+
+    def read_u16(self):
+        return self.feed.value(self.i)
+
+
+class FakeSensorUart:
+    """The sensor board's UART: chunk r of ``chunks`` (bytes) arrives before read r; after
+    the last chunk nothing more comes."""
+
+    def __init__(self, chunks):
+        self.chunks = chunks
+        self.reads = 0
+        self.pending = b""
+
+    def any(self):
+        if self.reads < len(self.chunks):
+            self.pending += self.chunks[self.reads]
+        self.reads += 1
+        return len(self.pending)
+
+    def read(self, n):
+        out, self.pending = self.pending[:n], self.pending[n:]
+        return out or None
+
+
+def settings(**overrides):
+    """config with ``overrides`` applied (module attributes), returned."""
+    for key, value in overrides.items():
+        setattr(config, key, value)
+    return config
+
+
+def hardware(recorder, clock, sensors, reset_by_watchdog=False):
+    """rig.Hardware on the fakes: the bus writes to a FakeBusUart (returned too)."""
+    uart = FakeBusUart(recorder)
+    bus = rig.DynamixelBus(uart, FakePin(recorder), config.SERVO_IDS,
+                           config.DXL_UART["baudrate"], clock)
+    return rig.Hardware(sensors, bus, clock, FakeWatchdog(recorder), rig.Storage(""),
+                        recorder.emit, reset_by_watchdog), uart
+
+
+def adc_hardware(recorder, clock, **feed):
+    """Hardware whose sensors are 11 FakeAdc channels on one Feed(**feed)."""
+    hw, uart = hardware(recorder, clock, None)
+    source = Feed(clock, uart, **feed)
+    hw.sensors = rig.AdcSensors([FakeAdc(source, i) for i in range(W_SENSORS)])
+    return hw, source

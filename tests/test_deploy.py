@@ -1,0 +1,201 @@
+"""``nlsoft-min deploy``: the dry run's files and commands exactly, a deploy through fake
+mpremote / mpy-cross executables, and bad input ending in one error line (exit 2)."""
+
+import json
+import os
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nlsoft_min import deploy, mpvm
+from nlsoft_min.experiments import NEUTRAL_SAMPLES, SETTLE_S
+from nlsoft_min.model import load_model
+from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
+from nlsoft_min.trajectories import make
+
+ROOT = Path(__file__).resolve().parent.parent
+MICRO = ROOT / "micropython"
+MODULES = sorted((MICRO / "nlsoft").glob("*.py"))
+PORT = "/dev/ttyUSB0"
+# Stand-ins for the tools: each logs its command line; mpremote fails "fs rm" (a first
+# deploy has no :nlsoft to remove), mpy-cross writes its -o file.
+FAKE_MPREMOTE = ('#!/bin/sh\necho "mpremote $*" >> "$DEPLOY_LOG"\n'
+                 '[ "$4" = "rm" ] && exit 1\nexit 0\n')
+FAKE_MPY_CROSS = ('#!/bin/sh\necho "mpy-cross $*" >> "$DEPLOY_LOG"\n'
+                  'while [ $# -gt 0 ]; do [ "$1" = "-o" ] && echo mpy > "$2"; shift; done\n')
+
+
+def run(*args, path_env=None, log=None):
+    env = dict(os.environ)
+    if path_env is not None:
+        env["PATH"] = path_env
+    if log is not None:
+        env["DEPLOY_LOG"] = str(log)
+    return subprocess.run([sys.executable, "-m", "nlsoft_min", "deploy", *map(str, args)],
+                          capture_output=True, text=True, env=env, timeout=300)
+
+
+def assert_clean_error(result, *fragments):
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def tools(tmp_path, *names):
+    """A folder holding fake executables ``names`` (mpremote, mpy-cross)."""
+    folder = tmp_path / "bin"
+    folder.mkdir(exist_ok=True)
+    for name in names:
+        exe = folder / name
+        exe.write_text({"mpremote": FAKE_MPREMOTE, "mpy-cross": FAKE_MPY_CROSS}[name])
+        exe.chmod(exe.stat().st_mode | stat.S_IXUSR)
+    return folder
+
+
+def twin_neutral():
+    """The neutral point as experiments.run_path measures it (seed 0, start pose)."""
+    params = PlantParams()
+    plant = SoftActuator(params, seed=0)
+    plant.reset()
+    y = [plant.step(params.u_start_rad).position_mm for _ in range(round(SETTLE_S / DT_S))]
+    return np.mean(y[-NEUTRAL_SAMPLES:], axis=0)
+
+
+def expected_text(stage, weights="gru", n_points=2400, neutral=None, mpy=False):
+    neutral = twin_neutral() if neutral is None else neutral
+    lines = [f"files (staged in {stage}):"]
+    for m in MODULES:
+        board = f"nlsoft/{m.stem}.mpy" if mpy else f"nlsoft/{m.name}"
+        lines.append(f"  :{board} <- {m}")
+    lines += [f"  :weights/{weights}.json <- {ROOT / 'weights' / f'{weights}.json'}",
+              f"  :path.json <- eight, {n_points} points, neutral "
+              f"{np.round(neutral, 3).tolist()} mm from the twin (seed 0)",
+              f"  :rig.py <- {MICRO / 'rig.py'}",
+              f"  :config.py <- {MICRO / 'config.py'} (WEIGHTS_FILE = \"weights/{weights}.json\")",
+              f"  :main.py <- {MICRO / 'main.py'}",
+              "commands:"]
+    if mpy:
+        lines += [f"mpy-cross -march=xtensawin -o {stage}/nlsoft/{m.stem}.mpy {m}"
+                  for m in MODULES]
+        lines.append(f"mpremote connect {PORT} fs rm -r :nlsoft")
+    lines += [f"mpremote connect {PORT} fs cp -r {stage}/nlsoft :",
+              f"mpremote connect {PORT} fs cp -r {stage}/weights :"]
+    lines += [f"mpremote connect {PORT} fs cp {stage}/{name} :{name}"
+              for name in ("path.json", "rig.py", "config.py", "main.py")]
+    return "\n".join(lines) + "\n"
+
+
+def test_dry_run_prints_the_files_and_commands_and_touches_nothing(tmp_path):
+    stage = tmp_path / "stage"
+    result = run("--port", PORT, "--dry-run", "--stage", stage, path_env=str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout == expected_text(stage)
+    assert not stage.exists() and result.stderr == ""
+    default = run("--port", PORT, "--dry-run", "--weights", "fc")  # the default stage folder
+    assert default.returncode == 0, default.stderr
+    assert default.stdout == expected_text(ROOT / "build" / "esp32", weights="fc")
+
+
+def test_dry_run_with_mpy_compiles_first_and_clears_the_package(tmp_path):
+    stage = tmp_path / "stage"
+    result = run("--port", PORT, "--dry-run", "--mpy", "--stage", stage, "--seconds", 2,
+                 path_env=str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout == expected_text(stage, n_points=240, mpy=True)
+    assert not stage.exists()
+
+
+def test_dry_run_uses_a_measured_neutral_point(tmp_path):
+    neutral = [10.0, 0.5, 9.0]
+    result = run("--port", PORT, "--dry-run", "--stage", tmp_path, "--neutral-mm", *neutral)
+    assert result.returncode == 0, result.stderr
+    assert f"neutral {neutral} mm from the measured (--neutral-mm)" in result.stdout
+
+
+def test_deploy_stages_the_board_files_and_runs_every_command(tmp_path):
+    stage, log = tmp_path / "stage", tmp_path / "log"
+    bin_dir = tools(tmp_path, "mpremote", "mpy-cross")
+    result = run("--port", PORT, "--mpy", "--stage", stage, "--seconds", 1.0,
+                 path_env=str(bin_dir), log=log)
+    assert result.returncode == 0, result.stderr
+    text = expected_text(stage, n_points=120, mpy=True)
+    assert result.stdout == text + f"deployed: reset the board to start it (mpremote connect " \
+                                   f"{PORT} reset)\n"
+    commands = text.split("commands:\n")[1].splitlines()
+    assert log.read_text().splitlines() == commands  # all run, in order; rm -r may fail
+    assert sorted(p.name for p in (stage / "nlsoft").iterdir()) == \
+        sorted(f"{m.stem}.mpy" for m in MODULES)
+    assert (stage / "weights" / "gru.json").read_bytes() == \
+        (ROOT / "weights" / "gru.json").read_bytes()
+    for name in ("rig.py", "main.py"):
+        assert (stage / name).read_text() == (MICRO / name).read_text()
+    source, staged = (MICRO / "config.py").read_text(), (stage / "config.py").read_text()
+    changed = [(a, b) for a, b in zip(source.splitlines(), staged.splitlines()) if a != b]
+    assert len(source.splitlines()) == len(staged.splitlines()) and changed == [
+        ('WEIGHTS_FILE = "weights/gru.json"  # model weights (nlsoft-min deploy --weights sets '
+         'this line)', 'WEIGHTS_FILE = "weights/gru.json"  # set by nlsoft-min deploy')]
+    board = {f"/board/{name}": (stage / name).read_text() for name in ("config.py", "rig.py")}
+    assert mpvm.run("import config, rig\nprint(config.WEIGHTS_FILE)", board) == \
+        "weights/gru.json\n"  # the staged config.py is valid MicroPython
+    doc = json.loads((stage / "path.json").read_text())
+    neutral = twin_neutral()
+    path = make("eight", neutral, 1.0)
+    assert doc["name"] == "eight" and doc["dt_s"] == DT_S
+    assert np.allclose(doc["u0_rad"], PlantParams().u_start_rad, atol=0, rtol=1e-15)
+    assert np.array_equal(doc["y0_mm"], neutral)
+    diff = np.max(np.abs(np.asarray(doc["points_mm"]) - path.positions_mm))
+    assert diff <= 5e-5, f"max_diff {diff} mm"  # 4 decimals
+    again = run("--port", PORT, "--stage", stage, "--weights", "fc", path_env=str(bin_dir),
+                log=log)
+    assert again.returncode == 0, again.stderr  # an earlier deploy's stage is cleared
+    assert sorted(p.name for p in (stage / "nlsoft").iterdir()) == [m.name for m in MODULES]
+    assert sorted(p.name for p in (stage / "weights").iterdir()) == ["fc.json"]
+
+
+def test_the_path_fits_every_shipped_model():
+    neutral = twin_neutral()
+    for name in ("fc", "gru", "lstm"):
+        model = load_model(ROOT / "weights" / f"{name}.json")
+        for path in ("eight", "pringle", "line", "point"):
+            doc = deploy.path_doc(model, path, neutral, PlantParams().u_start_rad)
+            y = np.asarray(doc["points_mm"])
+            assert np.all(np.abs(y - model.y_offset) <= model.y_scale), (name, path)
+
+
+@pytest.mark.parametrize("args, fragments", [
+    (["--weights", "nosuch"], ["--weights nosuch: no such weights file", "fc, gru, lstm"]),
+    (["--path", "circle"], ["unknown path 'circle'", "eight"]),
+    (["--neutral-mm", 0, 0, 0], ["neutral point leaves the model's workspace", "--neutral-mm"]),
+    (["--seconds", 0], ["path 'eight'", "seconds=0.0"]),
+    (["--u0-deg", "nan", 0], ["--u0-deg"]),
+])
+def test_bad_input_is_one_error_line(tmp_path, args, fragments):
+    result = run("--port", PORT, "--dry-run", "--stage", tmp_path / "stage", *args)
+    assert_clean_error(result, *fragments)
+    assert not (tmp_path / "stage").exists()
+
+
+def test_missing_tools_are_named_with_the_install_command(tmp_path):
+    stage = tmp_path / "stage"
+    result = run("--port", PORT, "--stage", stage, path_env=str(tmp_path))
+    assert_clean_error(result, "mpremote is not installed", 'pip install -e ".[deploy]"')
+    result = run("--port", PORT, "--stage", stage, "--mpy",
+                 path_env=str(tools(tmp_path, "mpremote")))
+    assert_clean_error(result, "mpy-cross is not installed", 'pip install -e ".[deploy]"')
+    assert result.stdout == "" and not stage.exists()
+
+
+def test_a_foreign_stage_folder_is_not_cleared(tmp_path):
+    stage = tmp_path / "mine"
+    stage.mkdir()
+    (stage / "notes.txt").write_text("keep")
+    result = run("--port", PORT, "--stage", stage, path_env=str(tools(tmp_path, "mpremote")),
+                 log=tmp_path / "log")
+    assert_clean_error(result, f"--stage {stage}: exists and was not made by nlsoft-min deploy")
+    assert (stage / "notes.txt").read_text() == "keep" and not (tmp_path / "log").exists()
