@@ -11,9 +11,8 @@ The board's file system after a deploy:
 path.json holds dt_s [s], u0_rad (2,) the start pose, y0_mm (3,) the neutral point (the
 end effector's position at rest at u0) and points_mm (T, 3). The neutral point is the
 twin's unless ``--neutral-mm`` gives the one measured on the rig; the twin's is found as
-in experiments.run_path: SETTLE_S at rest at u0, the mean of the last NEUTRAL_SAMPLES
-motion-capture samples (seed 0). Every point must lie in the model's output range, where
-the controller accepts references (controller.Controller.step).
+in experiments.run_path (``experiments.settle``, seed 0). Every point must lie in the
+model's output range, where the controller accepts references (controller.Controller.step).
 
 The files are first staged in a local folder (``--stage``, default build/esp32 in the
 repository), then copied with mpremote, one call per line of ``commands``; ``--mpy``
@@ -37,9 +36,9 @@ from pathlib import Path
 import numpy as np
 
 from nlsoft_min.errors import InputError
-from nlsoft_min.experiments import NEUTRAL_SAMPLES, SETTLE_S
+from nlsoft_min.experiments import settle
 from nlsoft_min.model import ARCHITECTURES, load_model
-from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
+from nlsoft_min.plant import PlantParams, SoftActuator
 from nlsoft_min.trajectories import make
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
@@ -77,11 +76,7 @@ class Plan:
 def twin_neutral_mm(u0_rad, seed=TWIN_SEED) -> np.ndarray:
     """The twin's neutral point (3,) [mm] at the start pose u0_rad (2,) [rad]."""
     params = PlantParams(u_start_rad=np.asarray(u0_rad, float))
-    plant = SoftActuator(params, seed=seed)
-    plant.reset()
-    recent = [plant.step(params.u_start_rad).position_mm
-              for _ in range(int(round(SETTLE_S / DT_S)))]
-    return np.mean(recent[-NEUTRAL_SAMPLES:], axis=0)
+    return settle(SoftActuator(params, seed=seed), params.u_start_rad)[1]
 
 
 def weights_file(name: str) -> Path:

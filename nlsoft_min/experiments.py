@@ -66,6 +66,18 @@ def plant_params(overrides) -> PlantParams:
     return params
 
 
+def settle(plant, u_start_rad):
+    """Reset the twin and hold it at the start pose for SETTLE_S; returns the last
+    observation and the neutral point (3,) [mm], the mean of the last NEUTRAL_SAMPLES
+    motion-capture positions: where every closed-loop run starts."""
+    plant.reset()
+    recent = []
+    for _ in range(int(round(SETTLE_S / DT_S))):
+        obs = plant.step(u_start_rad)
+        recent.append(obs.position_mm)
+    return obs, np.mean(recent[-NEUTRAL_SAMPLES:], axis=0)
+
+
 def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = None,
              config: ControllerConfig | None = None, seconds: float | None = None,
              events=(), replay_u=None) -> dict:
@@ -85,13 +97,8 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
     plant = SoftActuator(params, seed=seed)
     ctl = Controller(model, config)
     N = ctl.config.N
-    obs = plant.reset()
     u_start = np.asarray(params.u_start_rad, float)
-    recent = []
-    for _ in range(int(round(SETTLE_S / DT_S))):
-        obs = plant.step(u_start)
-        recent.append(obs.position_mm)
-    neutral = np.mean(recent[-NEUTRAL_SAMPLES:], axis=0)  # measured at the start
+    obs, neutral = settle(plant, u_start)
     ctl.reset(u_start, neutral)
     path = path_name(neutral) if callable(path_name) else make(path_name, neutral, seconds)
     T = len(path.positions_mm) - 1

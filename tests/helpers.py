@@ -11,3 +11,12 @@ def random_model(arch, rng, seed, y_scale_mm=(5.0, 20.0), carry_state=False):
     model.set_normalisation(rng.normal(size=model.p), rng.uniform(0.5, 2.0, model.p),
                             rng.normal(size=N_OUTPUTS), rng.uniform(*y_scale_mm, N_OUTPUTS))
     return model
+
+
+def assert_clean_error(result, *fragments):
+    """Exit 2, exactly one stderr line naming the problem, no traceback."""
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]

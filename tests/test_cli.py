@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import assert_clean_error
 
 from nlsoft_min import data
 
@@ -13,15 +14,6 @@ from nlsoft_min import data
 def run(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "nlsoft_min", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd, timeout=300)
-
-
-def assert_clean_error(result, *fragments):
-    """Exit 2, exactly one stderr line naming the problem, no traceback."""
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 2, (result.returncode, result.stderr)
-    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

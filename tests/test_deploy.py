@@ -10,11 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_clean_error
 
 from nlsoft_min import deploy, mpvm
-from nlsoft_min.experiments import NEUTRAL_SAMPLES, SETTLE_S
+from nlsoft_min.experiments import run_path
 from nlsoft_min.model import load_model
-from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
+from nlsoft_min.plant import DT_S, PlantParams
 from nlsoft_min.trajectories import make
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,14 +40,6 @@ def run(*args, path_env=None, log=None):
                           capture_output=True, text=True, env=env, timeout=300)
 
 
-def assert_clean_error(result, *fragments):
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 2, (result.returncode, result.stderr)
-    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-
-
 def tools(tmp_path, *names):
     """A folder holding fake executables ``names`` (mpremote, mpy-cross)."""
     folder = tmp_path / "bin"
@@ -59,12 +52,8 @@ def tools(tmp_path, *names):
 
 
 def twin_neutral():
-    """The neutral point as experiments.run_path measures it (seed 0, start pose)."""
-    params = PlantParams()
-    plant = SoftActuator(params, seed=0)
-    plant.reset()
-    y = [plant.step(params.u_start_rad).position_mm for _ in range(round(SETTLE_S / DT_S))]
-    return np.mean(y[-NEUTRAL_SAMPLES:], axis=0)
+    """The neutral point a closed-loop run on the twin starts from (seed 0)."""
+    return run_path(load_model(deploy.WEIGHTS_DIR / "fc.json"), "point", 0, seconds=DT_S)["y0_mm"]
 
 
 def expected_text(stage, weights="gru", n_points=2400, neutral=None, mpy=False):
