@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md",
                                                 ROOT / "micropython" / "README.md"]
 PLACEHOLDERS = {"R": "2", "S": "0", "W": "weights/gru.json", "FILE": "x.csv", "Y0": "1",
-                "Y1": "2", "Y2": "3", "PORT": "/dev/ttyUSB0", "N": "3"}
+                "Y1": "2", "Y2": "3", "PORT": "/dev/ttyUSB0", "N": "3", "NAME": "gru"}
 
 
 def fenced_blocks(text, language=None):
