@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nlsoft_min import data, deploy, experiments, golden, mpvm
+from nlsoft_min import data, deploy, experiments, footprint, golden, mpvm
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
@@ -448,7 +448,6 @@ def cmd_deploy(args) -> int:
 
 
 def cmd_footprint(args) -> int:
-    from nlsoft_min import footprint
     footprint.check_settings(args.steps, args.warmup, args.host_steps, args.jobs)
     if args.json and args.json != "-":
         _check_out(args.json, (".json",))
@@ -593,7 +592,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the files and mpremote commands; touch nothing")
     p.set_defaults(func=cmd_deploy)
 
-    from nlsoft_min import footprint
     p = sub.add_parser("footprint", help="flash, code, heap, array work and step time per "
                                          "model and mode (MicroPython and CPython)")
     p.add_argument("--steps", type=int, default=footprint.STEPS,
