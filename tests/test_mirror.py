@@ -18,7 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 HOST, PORT = ROOT / "nlsoft_min", ROOT / "micropython" / "nlsoft"
 MIRRORED = ("errors", "layers", "model", "predictor", "derivatives", "cost", "solver",
-            "controller", "dynamixel")
+            "controller", "dynamixel", "link")
 PORT_ONLY_MODULES = {"__init__", "backend", "purenp"}  # the array backend
 HOST_ONLY = {  # nlsoft_min functions that never run on the board, and why
     "layers": {"_uniform": "random initialisation (training)"},
