@@ -7,7 +7,7 @@ WEIGHTS_FILE; edit the rest here (or on the board) to match your rig.
 
 Servo mapping (rig.ServoMap): the command u_i [rad] of servo i becomes the goal position
 
-    ticks_i = clip(round(SERVO_ZERO_TICKS[i] + SERVO_SIGN[i] * u_i * 1023 / (300 deg)),
+    ticks_i = clip(round(SERVO_ZERO_TICKS[i] + SERVO_SIGN[i] * u_i * 1024 / (300 deg)),
                    SERVO_TICK_LIMITS[i])
 
 so u = 0 is the servo's centre (512 ticks = 150 deg) unless SERVO_ZERO_TICKS moves it,
@@ -17,6 +17,9 @@ and SERVO_SIGN = -1 turns a servo mounted the other way round.
 # ------------------------------------------------------------------------ loop
 RATE_HZ = 120  # [Hz] the paper's sampling rate (8.33 ms), the rate the models were trained at
 AUTORUN = True  # [bool] main.py starts the application at boot on an ESP32; False: REPL only
+# "run": track path.json on the rig (main.main); "hil": hardware in the loop (main.hil), the
+# host's twin sends the sensors and takes the commands over LINK_UART (docs/protocol.md)
+MODE = "run"
 
 # ------------------------------------------------------------------------ files on the flash
 WEIGHTS_FILE = "weights/gru.json"  # model weights (nlsoft-min deploy --weights sets this line)
@@ -79,3 +82,17 @@ FAULT_STOP_STEPS = 12  # [samples] consecutive controller faults (0.1 s) before 
 # ------------------------------------------------------------------------ telemetry
 TELEMETRY_EVERY = 120  # [samples] one line per second at 120 Hz
 TELEMETRY_UART = None  # None: print() to the USB REPL; or a dict like DXL_UART for a UART
+
+# ------------------------------------------------------------------------ host link
+# The binary link to the host (docs/protocol.md): a 3.3 V USB-serial adapter on UART1's pins
+# (free unless SENSOR_SOURCE = "serial", which needs them). At 921600 bit/s a HIL sample's
+# frames (34 bytes up, 65 down) take 0.4 and 0.7 ms; 115200 bit/s works too but carries the
+# 65 bytes in 5.6 ms of the 8.3 ms period (docs/protocol.md, "Sizes at 120 Hz"; our choice).
+LINK_UART = {"id": 1, "baudrate": 921600, "tx": 19, "rx": 18}
+LINK_STREAM = False  # [bool] MODE "run": also send every sample's sensors and telemetry to
+# the host on LINK_UART, for nlsoft-min log
+HIL_HOLD_TICKS = 2  # [samples] without sensors before the board holds its last command
+HIL_STOP_S = 0.5  # [s] without sensors before the board turns the torque off (safe stop)
+HIL_POLL_US = 200  # [us] between polls of the link while waiting for frames (our choice)
+HIL_MAX_UPLOAD_BYTES = 131072  # [bytes] largest weights file or reference path accepted:
+# a 40 s path at 120 Hz is 4801 points x 24 bytes = 115 kB

@@ -24,18 +24,28 @@ lines (docs/esp32.md, "Telemetry"), comma-separated:
       <sensor faults>,<reference faults>,<solver faults>,<overruns>
     CAL,<max_raw 1..11>
     STOP,<samples run>,<reason>
+    HIL,ready                                    (HIL mode: serving the host)
+
+With config.LINK_STREAM the loop also sends every sample's raw sensor counts and telemetry
+to the host as binary frames (docs/protocol.md) for ``nlsoft-min log``. config.MODE "hil"
+runs ``hil`` instead of ``main``: hardware in the loop, the controller fed by the host's
+twin over the link (HilDevice).
 """
 
 import gc
+import json
 import math
+import struct
 import sys
 from array import array
 
 import config
 import rig
+from nlsoft import link
 from nlsoft.backend import np
 from nlsoft.controller import Controller, ControllerConfig
-from nlsoft.model import W_SENSORS, load_model
+from nlsoft.errors import InputError
+from nlsoft.model import W_SENSORS, load_model, model_from_dict
 
 HOLD_FEED_US = 100000  # [us] watchdog feeding period while idling after a stop (our choice)
 
@@ -212,6 +222,10 @@ class App:
                              f"{cfg.SENSOR_SOURCE!r})")
         hw.bus.moving_speed(cfg.CONTROL_MOVING_SPEED)
         self.ctl.reset(self.path.u0_rad, self.path.y0_mm)
+        if hw.link is not None:  # LINK_STREAM: what nlsoft-min log needs to normalise
+            c = self.ctl.config
+            hw.link.send(link.START, link.pack_start(self.path.u0_rad, self.path.y0_mm,
+                                                     self.max_raw, c.N, c.mode))
         hw.emit(f"START,{cfg.WEIGHTS_FILE},{self.path.name},{self.ctl.config.N},"
                 f"{self.path.steps}")
 
@@ -235,6 +249,8 @@ class App:
             if loop_us > self.period_us:
                 self.overruns += 1
             loop_max_us = max(loop_max_us, loop_us)
+            if hw.link is not None:
+                self.stream(k, raw, u, loop_us)
             faulty = faulty + 1 if ctl.fault is not None else 0
             if self.k % cfg.TELEMETRY_EVERY == 0:
                 self.telemetry(k, u, loop_us, loop_max_us)
@@ -243,7 +259,18 @@ class App:
                 self.stopped = safe_stop(hw, self.k, "fault: " + ctl.fault)
                 return self.stopped
             self.pacer.wait()
+        stream_stop(hw, "end of path")
         return "end of path"
+
+    def stream(self, k, raw, u, loop_us):
+        """LINK_STREAM: sample k's raw counts (when read) and telemetry to the host."""
+        host = self.hw.link
+        if raw is not None:
+            host.send(link.SENSORS, link.pack_sensors(k, [min(max(int(v), 0), 0xFFFF)
+                                                          for v in raw]))
+        host.send(link.TELEMETRY, link.pack_telemetry(
+            k, u, self.ctl.y_hat, loop_us, link.FAULT_FLAGS.get(self.ctl.fault, 0),
+            host.decoder.rejected_total()))
 
     def telemetry(self, k, u, loop_us, loop_max_us):
         ctl = self.ctl
@@ -258,7 +285,14 @@ def safe_stop(hw, k, reason):
     """Torque off on every servo and say why; returns ``reason``."""
     hw.bus.torque(False)
     hw.emit(f"STOP,{k},{reason}")
+    stream_stop(hw, reason)
     return reason
+
+
+def stream_stop(hw, reason):
+    """Tell the host on the link, if there is one, that the loop stopped and why."""
+    if hw.link is not None:
+        hw.link.send(link.STOP, link.pack_text(reason))
 
 
 def hold(hw, max_s=None):
@@ -307,5 +341,197 @@ def _maxima(values, w, file):
     return out
 
 
+# ------------------------------------------------------------------------ HIL mode
+class Float64Points:
+    """``points[i]``: float i of little-endian float64 values in ``data`` (bytes), read in
+    place, so a REFERENCE upload serves ReferencePath.window without a copy."""
+
+    def __init__(self, data):
+        self.data = data
+
+    def __getitem__(self, i):
+        return struct.unpack_from("<d", self.data, 8 * i)[0]
+
+
+class UploadedPath(ReferencePath):
+    """HIL mode's reference path: the host's points (T, 3) [mm] as float64 bytes, so the
+    board's references are the host's bit for bit (on a float32 board, rounded once)."""
+
+    def __init__(self, data, N):  # not ReferencePath's: no path.json to parse
+        self.points = Float64Points(data)  # (T*3,) [mm]
+        self.name = "uploaded"
+        self.n_points = len(data) // 24  # T: 3 float64 a point
+        self.steps = self.n_points - 1
+        self.rows = [[0.0, 0.0, 0.0] for _ in range(N)]  # (N, 3) buffer of ``window``
+
+
+class HilDevice:
+    """Hardware in the loop (docs/protocol.md): App's controller, fed by the host's twin.
+
+    The host uploads the weights and the reference path (chunks, each ACKed), then START
+    (u0, y0, the twin's calibration maxima, N, mode) resets the controller and turns the
+    torque on. Each SENSORS frame (sample k, raw counts) newer than the last one used is
+    answered at once: l = normalise(raw, max_raw) as in App.run, u = ctl.step(l,
+    path.window(k)), COMMAND (u, answering the frame's seq) and TELEMETRY. A SENSORS
+    frame that is not newer (a duplicate, or overtaken) is only counted (``stale``).
+    With no sensors for HIL_HOLD_TICKS periods the board holds its last command (the
+    controller does not run on old sensors; TELEMETRY with FLAG_HOLD once a period);
+    after HIL_STOP_S it makes a safe stop (torque off, STOP) and answers SENSORS with
+    ERROR_NOT_RUNNING until the host sends START again.
+    """
+
+    def __init__(self, cfg, hw):
+        self.cfg, self.hw, self.link = cfg, hw, hw.link
+        self.period_us = int(1000000 // cfg.RATE_HZ)  # [us]
+        self.weights = link.Upload(cfg.HIL_MAX_UPLOAD_BYTES)
+        self.reference = link.Upload(cfg.HIL_MAX_UPLOAD_BYTES)
+        self.model = None
+        self.model_seq = None  # seq of the weights chunk that completed self.model's upload
+        self.ctl = None
+        self.path = None
+        self.max_raw = None  # (w,) the twin's calibration maxima [counts]
+        self.l = [0.0] * W_SENSORS  # (w,) normalised sensors of the current sample
+        self.running = False
+        self.control_seq = None  # seq of the last START or STOP acted on
+        self.last_seq = None  # seq of the last SENSORS frame used
+        self.last_us = 0  # [us] when it arrived (or START)
+        self.hold_us = 0  # [us] when the last FLAG_HOLD telemetry went out
+        self.holding = False
+        self.k = 0  # sample index of the last step
+        self.steps = self.stale = self.holds = self.stops = 0
+
+    def serve(self, max_s=None):
+        """Poll the link every HIL_POLL_US and feed the watchdog, for ever (max_s [s]: for
+        the tests)."""
+        clock = self.hw.clock
+        t0 = clock.ticks_us()
+        while max_s is None or clock.ticks_diff(clock.ticks_us(), t0) < max_s * 1e6:
+            self.poll()
+            self.hw.watchdog.feed()
+            clock.sleep_us(self.cfg.HIL_POLL_US)
+
+    def poll(self):
+        """Act on the frames that arrived: control frames in order, then the newest
+        SENSORS frame; with none, check how long the sensors have been missing."""
+        newest = None  # (seq, payload)
+        for msg_type, seq, payload in self.link.receive():
+            if msg_type != link.SENSORS:
+                self.control(msg_type, seq, payload)
+            elif newest is None or link.seq_newer(seq, newest[0]):
+                if newest is not None:  # overtaken by this one
+                    self.stale += 1
+                newest = (seq, payload)
+            else:
+                self.stale += 1
+        if newest is not None:
+            self.sensors(newest[0], newest[1])
+        elif self.running:
+            self.check_gap()
+
+    def sensors(self, seq, payload):
+        if not self.running:
+            self.link.send(link.ERROR, link.pack_error(link.ERROR_NOT_RUNNING, seq,
+                                                       "not running: send START"))
+            return
+        if not link.seq_newer(seq, self.last_seq):
+            self.stale += 1
+            return
+        clock = self.hw.clock
+        t0 = clock.ticks_us()
+        k, raw = link.unpack_sensors(payload)
+        l = rig.normalise(raw, self.max_raw, self.l)
+        u = self.ctl.step(l, self.path.window(k))  # (m,) [rad]
+        self.hw.bus.command(seq, u)
+        loop_us = clock.ticks_diff(clock.ticks_us(), t0)
+        self.last_seq, self.last_us, self.k = seq, t0, k
+        self.holding = False
+        self.steps += 1
+        self.telemetry(u, loop_us, link.FAULT_FLAGS.get(self.ctl.fault, 0))
+
+    def check_gap(self):
+        """Hold after HIL_HOLD_TICKS periods without sensors, stop after HIL_STOP_S."""
+        clock = self.hw.clock
+        now = clock.ticks_us()
+        gap_us = clock.ticks_diff(now, self.last_us)
+        if gap_us >= self.cfg.HIL_STOP_S * 1e6:
+            self.running = False
+            self.stops += 1
+            safe_stop(self.hw, self.k, f"link: no sensors for {self.cfg.HIL_STOP_S:g} s")
+        elif (gap_us >= self.cfg.HIL_HOLD_TICKS * self.period_us
+              and (not self.holding or clock.ticks_diff(now, self.hold_us) >= self.period_us)):
+            if not self.holding:
+                self.holds += 1
+            self.holding = True
+            self.hold_us = now
+            self.telemetry(self.ctl.u_last, 0, link.FLAG_HOLD)
+
+    def telemetry(self, u, loop_us, flags):
+        self.link.send(link.TELEMETRY, link.pack_telemetry(
+            self.k, u, self.ctl.y_hat, loop_us, flags, self.link.decoder.rejected_total()))
+
+    def control(self, msg_type, seq, payload):
+        """Uploads, START and STOP: ACK what was taken (a repeat too), ERROR the rest."""
+        if msg_type == link.WEIGHTS or msg_type == link.REFERENCE:
+            upload = self.weights if msg_type == link.WEIGHTS else self.reference
+            if not upload.add(seq, payload):
+                return self.refuse(link.ERROR_UPLOAD, seq, "chunk out of order or too large")
+        elif msg_type == link.START and seq != self.control_seq:
+            problem = self.start(payload)
+            if problem is not None:
+                return self.refuse(link.ERROR_START, seq, problem)
+            self.control_seq = seq
+        elif msg_type == link.STOP and seq != self.control_seq:
+            self.control_seq = seq
+            if self.running:
+                self.running = False
+                safe_stop(self.hw, self.k, "host: STOP")
+        elif msg_type != link.START and msg_type != link.STOP:
+            return None  # frames the board does not take (COMMAND, TELEMETRY, ...)
+        self.link.send(link.ACK, link.pack_ack(seq))
+        return None
+
+    def refuse(self, code, seq, text):
+        self.link.send(link.ERROR, link.pack_error(code, seq, text))
+
+    def start(self, payload):
+        """Reset the controller at (u0, y0) and run; returns None, or what is wrong."""
+        if not (self.weights.complete() and self.reference.complete()):
+            return "upload the weights and the reference first"
+        u0, y0, max_raw, N, mode = link.unpack_start(payload)
+        try:
+            if self.model_seq != self.weights.last_seq:
+                self.model = model_from_dict(json.loads(bytes(self.weights.data).decode()),
+                                             "uploaded weights")
+                self.model_seq = self.weights.last_seq
+            ctl = Controller(self.model, ControllerConfig(N=N, mode=mode))
+            ctl.reset(u0, y0)
+            self.max_raw = _maxima(list(max_raw), W_SENSORS, "START")
+        except (InputError, SetupError, ValueError) as e:
+            return str(e)
+        self.ctl, self.path = ctl, UploadedPath(self.reference.data, N)
+        self.hw.bus.torque(True)
+        self.running, self.holding, self.last_seq = True, False, None
+        self.last_us = self.hw.clock.ticks_us()
+        return None
+
+
+def hil(cfg, hw, max_s=None):
+    """The board's sequence in HIL mode: after a watchdog reset only the torque off (as
+    ``main``); else start the watchdog and serve the host (max_s [s]: for the tests).
+    Returns the HilDevice."""
+    if hw.reset_by_watchdog:
+        safe_stop(hw, 0, "watchdog reset")
+        return None
+    device = HilDevice(cfg, hw)
+    hw.watchdog.start(cfg.WATCHDOG_MS)
+    hw.emit("HIL,ready")
+    try:
+        device.serve(max_s)
+    except BaseException as e:  # Ctrl-C too: the host's twin must learn that we stopped
+        safe_stop(hw, device.k, f"exception: {e!r}")
+        raise
+    return device
+
+
 if sys.platform == "esp32" and config.AUTORUN:
-    main(config, rig.board(config))
+    (hil if config.MODE == "hil" else main)(config, rig.board(config))

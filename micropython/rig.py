@@ -6,53 +6,22 @@ Each class takes the hardware objects it drives (ADC channels, a UART, a pin) or
 in the tests on simulated pins, UARTs and clocks, under CPython and under MicroPython
 (tests/test_esp32_app.py).
 
-Dynamixel Protocol 1.0 (ROBOTIS e-Manual, "Protocol 1.0", Instruction Packet, Sync Write):
-
-    packet   = 0xFF 0xFF ID LEN INSTR P1 .. PN CHKSUM,    LEN = N + 2
-    CHKSUM   = ~(ID + LEN + INSTR + P1 + ... + PN) & 0xFF
-    SYNC_WRITE: ID = 0xFE (broadcast), INSTR = 0x83, P1 = start address, P2 = L data bytes
-             per servo, then [servo id, byte 1 .. byte L] per servo; LEN = (L + 1) n + 4.
-
-A broadcast gets no status packet back (same page), so this application only ever writes
+The Dynamixel packets come from ``nlsoft.dynamixel`` (Protocol 1.0, ROBOTIS e-Manual;
+docs/protocol.md): SYNC_WRITE to the broadcast ID. A broadcast gets no status packet back (same page), so this application only ever writes
 to the bus. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on,
-0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 0.29 deg a
-tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick,
+0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg
+a tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick,
 0 = the motor's full speed without speed control).
 """
 
 import math
 
-INSTR_SYNC_WRITE = 0x83  # Protocol 1.0 Sync Write
-BROADCAST_ID = 0xFE  # Protocol 1.0 broadcast ID
-ADDR_TORQUE_ENABLE = 24  # RX-64 control table, 1 byte
-ADDR_GOAL_POSITION = 30  # RX-64 control table, 2 bytes
-ADDR_MOVING_SPEED = 32  # RX-64 control table, 2 bytes
-TICKS_MAX = 1023  # RX-64 Goal Position range 0 .. 1023 [ticks]
-TICKS_PER_RAD = TICKS_MAX / math.radians(300.0)  # 1023 ticks over 300 deg: 195.4 [ticks/rad]
+from nlsoft import dynamixel as dxl
+
+ADDR_TORQUE_ENABLE = dxl.TORQUE_ENABLE[0]  # RX-64 control table, 1 byte
+ADDR_GOAL_POSITION = dxl.GOAL_POSITION[0]  # RX-64 control table, 2 bytes
+ADDR_MOVING_SPEED = dxl.MOVING_SPEED[0]  # RX-64 control table, 2 bytes
 UART_BITS_PER_BYTE = 10  # 8 data bits, 1 start, 1 stop, no parity (RX-64 "Protocol Type")
-
-
-# ------------------------------------------------------------------------ Protocol 1.0
-def checksum(body):
-    """~(ID + LEN + INSTR + P1 + ... + PN) & 0xFF for ``body`` = [ID, LEN, INSTR, P...]."""
-    return ~sum(body) & 0xFF
-
-
-def sync_write_packet(start_addr, data_len, items):
-    """SYNC_WRITE instruction packet (bytes): ``items`` = [(servo id, [L data bytes]), ...]."""
-    params = [start_addr, data_len]
-    for servo_id, data in items:
-        if len(data) != data_len:
-            raise ValueError(f"servo {servo_id}: {len(data)} data bytes, expected {data_len}")
-        params.append(servo_id)
-        params.extend(data)
-    body = [BROADCAST_ID, len(params) + 2, INSTR_SYNC_WRITE] + params
-    return bytes([0xFF, 0xFF] + body + [checksum(body)])
-
-
-def u16_le(value):
-    """A 2-byte control-table value as [low byte, high byte] (Protocol 1.0 is little endian)."""
-    return [value & 0xFF, (value >> 8) & 0xFF]
 
 
 class ServoMap:
@@ -61,14 +30,14 @@ class ServoMap:
         ticks_i = clip(round(zero_ticks_i + sign_i u_i TICKS_PER_RAD), lo_i, hi_i)
 
     zero_ticks (m,) goal at u = 0 [ticks]; sign (m,) +1 or -1; tick_limits (m,) (lo, hi)
-    [ticks]. Rounding is half up (floor(x + 0.5)), the same in CPython and MicroPython.
-    A non-finite u raises ValueError (floor of NaN) or OverflowError (of Inf).
+    [ticks] (``dynamixel.u_to_ticks``). Rounding is half up, the same in CPython and
+    MicroPython; a non-finite u raises ValueError.
     """
 
     def __init__(self, zero_ticks, sign, tick_limits):
         for lo, hi in tick_limits:
-            if not 0 <= lo < hi <= TICKS_MAX:
-                raise ValueError(f"tick limits ({lo}, {hi}) outside 0 .. {TICKS_MAX}")
+            if not 0 <= lo < hi <= dxl.TICKS_MAX:
+                raise ValueError(f"tick limits ({lo}, {hi}) outside 0 .. {dxl.TICKS_MAX}")
         self.zero_ticks = tuple(zero_ticks)
         self.sign = tuple(sign)
         self.tick_limits = tuple(tuple(lim) for lim in tick_limits)
@@ -77,10 +46,8 @@ class ServoMap:
         """Goal positions [ticks] (list of m ints) for the command u_rad (m,) [rad]."""
         out = []
         for i in range(len(self.zero_ticks)):
-            x = self.zero_ticks[i] + self.sign[i] * float(u_rad[i]) * TICKS_PER_RAD
-            t = math.floor(x + 0.5)
             lo, hi = self.tick_limits[i]
-            out.append(lo if t < lo else hi if t > hi else t)
+            out.append(dxl.u_to_ticks(float(u_rad[i]), self.zero_ticks[i], self.sign[i], lo, hi))
         return out
 
 
@@ -110,18 +77,17 @@ class DynamixelBus:
 
     def goal(self, ticks):
         """Goal Position (address 30) of every servo, ticks (m,) [ticks], in one packet."""
-        self.send(sync_write_packet(ADDR_GOAL_POSITION, 2,
-                                    [(i, u16_le(t)) for i, t in zip(self.servo_ids, ticks)]))
+        self.send(dxl.sync_write_register(dxl.GOAL_POSITION, self.servo_ids, ticks))
 
     def torque(self, on):
         """Torque Enable (address 24) of every servo: 1 on, 0 off."""
-        self.send(sync_write_packet(ADDR_TORQUE_ENABLE, 1,
-                                    [(i, [1 if on else 0]) for i in self.servo_ids]))
+        self.send(dxl.sync_write_register(dxl.TORQUE_ENABLE, self.servo_ids,
+                                          [1 if on else 0] * len(self.servo_ids)))
 
     def moving_speed(self, speed):
         """Moving Speed (address 32) of every servo [0.111 rpm]; 0 = no speed control."""
-        self.send(sync_write_packet(ADDR_MOVING_SPEED, 2,
-                                    [(i, u16_le(speed)) for i in self.servo_ids]))
+        self.send(dxl.sync_write_register(dxl.MOVING_SPEED, self.servo_ids,
+                                          [speed] * len(self.servo_ids)))
 
 
 # ------------------------------------------------------------------------ sensors
@@ -247,8 +213,10 @@ class Watchdog:
         self.wdt = None
 
     def start(self, timeout_ms):
-        import machine
-
+        try:
+            import machine
+        except ImportError:  # CPython (the simulated HIL device): no watchdog
+            return
         if hasattr(machine, "WDT"):
             self.wdt = machine.WDT(timeout=timeout_ms)
 
@@ -308,10 +276,13 @@ class UartTelemetry:
 
 class Hardware:
     """What main.App drives: sensors (``read()``), bus (DynamixelBus), clock (Clock),
-    watchdog (Watchdog), storage (Storage), emit (callable taking a telemetry line) and
-    reset_by_watchdog (bool: this boot follows a watchdog reset)."""
+    watchdog (Watchdog), storage (Storage), emit (callable taking a telemetry line),
+    reset_by_watchdog (bool: this boot follows a watchdog reset) and link (nlsoft.link.Link
+    to the host, or None). In HIL mode (main.HilDevice) sensors is None and bus a
+    LinkServos: the host's twin stands in for the rig."""
 
-    def __init__(self, sensors, bus, clock, watchdog, storage, emit, reset_by_watchdog=False):
+    def __init__(self, sensors, bus, clock, watchdog, storage, emit, reset_by_watchdog=False,
+                 link=None):
         self.sensors = sensors
         self.bus = bus
         self.clock = clock
@@ -319,6 +290,79 @@ class Hardware:
         self.storage = storage
         self.emit = emit
         self.reset_by_watchdog = reset_by_watchdog
+        self.link = link
+
+
+# ------------------------------------------------------------------------ the host link
+class LinkServos:
+    """The command sink of HIL mode: the host's twin stands in for the servos, so each
+    command goes to it as a COMMAND frame and the torque as a TORQUE frame
+    (docs/protocol.md, "Link protocol")."""
+
+    def __init__(self, host_link):
+        from nlsoft import link  # here, as in board(): rig.py loads without the package
+
+        self.link = host_link
+        self.protocol = link
+
+    def command(self, answers, u_rad):
+        """u (m,) [rad], answering the SENSORS frame of seq ``answers``."""
+        self.link.send(self.protocol.COMMAND, self.protocol.pack_command(answers, u_rad))
+
+    def torque(self, on):
+        self.link.send(self.protocol.TORQUE, self.protocol.pack_torque(on))
+
+
+class SerialPortUart:
+    """machine.UART's any / read / write on a pyserial port opened with timeout=0: the
+    board's end of the link when this code runs under CPython (the simulated device of
+    ``nlsoft-min hil --simulate-device``)."""
+
+    def __init__(self, port):
+        self.port = port
+
+    def any(self):
+        return self.port.in_waiting
+
+    def read(self, n):
+        return self.port.read(n)
+
+    def write(self, data):
+        return self.port.write(data)
+
+
+class HostClock:
+    """Clock's methods on CPython, which has no time.ticks_us: the monotonic clock of
+    ``time_module`` in microseconds, which does not wrap."""
+
+    def __init__(self, time_module):
+        self.time = time_module
+
+    def ticks_us(self):
+        return self.time.monotonic_ns() // 1000
+
+    def ticks_diff(self, a, b):
+        return a - b
+
+    def ticks_add(self, a, delta):
+        return a + delta
+
+    def sleep_us(self, us):
+        self.time.sleep(us / 1e6)
+
+
+def host_hardware(cfg, port_name):
+    """HIL hardware for this code under CPython: the link on the serial port
+    ``port_name`` (pyserial), a monotonic clock, no watchdog, telemetry lines on stdout."""
+    import time
+
+    import serial
+    from nlsoft import link
+
+    port = serial.Serial(port_name, cfg.LINK_UART["baudrate"], timeout=0)
+    host_link = link.Link(SerialPortUart(port))
+    return Hardware(None, LinkServos(host_link), HostClock(time), Watchdog(), Storage(""),
+                    print, link=host_link)
 
 
 def _uart(machine, settings, **extra):
@@ -327,11 +371,23 @@ def _uart(machine, settings, **extra):
 
 
 def board(cfg):
-    """The real hardware on an ESP32, from the settings module ``cfg`` (config.py)."""
+    """The real hardware on an ESP32, from the settings module ``cfg`` (config.py). MODE
+    "hil": the link on LINK_UART, no sensors, LinkServos as the bus; MODE "run": the
+    sensors and the Dynamixel bus, and the link too when LINK_STREAM is set."""
     import machine
+    from nlsoft import link
     from nlsoft.model import W_SENSORS
 
     clock = Clock()
+    emit = print if cfg.TELEMETRY_UART is None else UartTelemetry(
+        _uart(machine, cfg.TELEMETRY_UART))
+    reset = machine.reset_cause() == machine.WDT_RESET
+    host_link = None
+    if cfg.MODE == "hil" or cfg.LINK_STREAM:
+        host_link = link.Link(_uart(machine, cfg.LINK_UART, timeout=0, rxbuf=1024))
+    if cfg.MODE == "hil":
+        return Hardware(None, LinkServos(host_link), clock, Watchdog(), Storage(""), emit, reset,
+                        host_link)
     if cfg.SENSOR_SOURCE == "adc":
         if len(cfg.ADC_PINS) != W_SENSORS:
             raise ValueError(f"ADC_PINS: {len(cfg.ADC_PINS)} pins, the model reads {W_SENSORS}")
@@ -349,7 +405,4 @@ def board(cfg):
     bus = DynamixelBus(_uart(machine, cfg.DXL_UART),
                        machine.Pin(cfg.DXL_DIR_PIN, machine.Pin.OUT, value=0),
                        cfg.SERVO_IDS, cfg.DXL_UART["baudrate"], clock)
-    emit = print if cfg.TELEMETRY_UART is None else UartTelemetry(
-        _uart(machine, cfg.TELEMETRY_UART))
-    return Hardware(sensors, bus, clock, Watchdog(), Storage(""), emit,
-                    machine.reset_cause() == machine.WDT_RESET)
+    return Hardware(sensors, bus, clock, Watchdog(), Storage(""), emit, reset, host_link)

@@ -457,6 +457,32 @@ def cmd_footprint(args) -> int:
     return 0
 
 
+def cmd_hil(args) -> int:
+    from nlsoft_min import hil
+
+    if (args.port is None) == (not args.simulate_device):
+        raise InputError("hil: give --port PORT or --simulate-device (one of them)")
+    for path, suffixes in ((args.csv, (".csv",)), (args.json, (".json",))):
+        if path and path != "-":
+            _check_out(path, suffixes)
+    doc, result = hil.hil(args.port, args.simulate_device, args.weights, args.path,
+                          args.seconds, args.seed, _config(args), args.rate, log=_log)
+    if args.csv:
+        _write_text(args.csv, run_csv(result))
+    print(json.dumps(doc))
+    _write_json(args.json, doc)
+    return 0
+
+
+def cmd_log(args) -> int:
+    from nlsoft_min import hil
+
+    _check_out(args.out, (".csv", ".npz"))
+    doc = hil.record(args.port, args.out, args.seconds, log=_log)
+    print(json.dumps(doc))
+    return 0
+
+
 # ------------------------------------------------------------------------ parser
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nlsoft-min", description=__doc__.splitlines()[0])
@@ -603,6 +629,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="MicroPython interpreters at once")
     p.add_argument("--json", help="write the full report here ('-': stdout)")
     p.set_defaults(func=cmd_footprint)
+
+    p = sub.add_parser("hil", help="hardware in the loop: the twin here, the controller on the "
+                                    "board (or a simulated one)")
+    p.add_argument("--port", help="the board's link port (config.LINK_UART), e.g. /dev/ttyUSB1")
+    p.add_argument("--simulate-device", action="store_true",
+                   help="run the board's code under CPython behind a pty pair instead")
+    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"), help="uploaded to the board")
+    p.add_argument("--path", default="eight", help="eight, pringle, line, point or FILE.csv")
+    p.add_argument("--seconds", type=float, default=None, help="path length (default: its own)")
+    p.add_argument("--rate", type=float, default=120.0,
+                   help="host loop [Hz]; 0: as fast as the board answers (lockstep)")
+    p.add_argument("--csv", help="write the run (reference, position, estimate, commands) here")
+    controller_options(p)
+    p.set_defaults(func=cmd_hil)
+
+    p = sub.add_parser("log", help="record the board's sensor and command stream (LINK_STREAM)")
+    p.add_argument("--port", required=True, help="the board's link port")
+    p.add_argument("--out", required=True, help="FILE.csv or FILE.npz, the format train reads")
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    p.set_defaults(func=cmd_log)
 
     return parser
 

@@ -42,8 +42,10 @@ RX64_MODEL_NUMBER = 64  # Model Number's value on an RX-64
 TICKS_MAX = 1023  # [ticks] Goal/Present Position 0 .. 1023 (e-Manual, RX-64)
 RANGE_DEG = 300.0  # [deg] the angle 0 .. 1023 ticks span (e-Manual, RX-64: 0 .. 300 deg)
 CENTRE_TICKS = 512  # [ticks] the centre, 150 deg (e-Manual, RX-64, Goal Position figure)
-TICKS_PER_DEG = TICKS_MAX / RANGE_DEG  # 3.41 [ticks/deg]: 0.293 deg a tick ("0.29 deg")
-TICKS_PER_RAD = TICKS_MAX / math.radians(RANGE_DEG)  # 195.4 [ticks/rad], as config.py
+# The resolution is 300 deg / 1024 ticks (0.293 deg, the e-Manual's "0.29 deg"), so the
+# centre 512 is 150 deg exactly.
+TICKS_PER_DEG = (TICKS_MAX + 1) / RANGE_DEG  # 3.413 [ticks/deg]
+TICKS_PER_RAD = (TICKS_MAX + 1) / math.radians(RANGE_DEG)  # 195.6 [ticks/rad]
 
 
 # ------------------------------------------------------------------------ packets out

@@ -10,6 +10,7 @@ import json
 
 import config
 import rig
+from nlsoft import dynamixel as dxl
 from nlsoft.model import W_SENSORS
 
 TICKS_PERIOD = 1 << 30  # MicroPython's time.ticks_us wraps at 2**30 on the ESP32 port
@@ -81,7 +82,7 @@ class FakeBusUart:
     def write(self, data):
         self.recorder.events.append("write")
         self.recorder.packets.append(list(data))
-        if data[4] == rig.INSTR_SYNC_WRITE and data[5] == rig.ADDR_GOAL_POSITION:
+        if data[4] == dxl.INSTR_SYNC_WRITE and data[5] == rig.ADDR_GOAL_POSITION:
             for j in range(7, len(data) - 1, 3):
                 self.goal[data[j]] = data[j + 1] + 256 * data[j + 2]
 

@@ -130,6 +130,7 @@ def test_deploy_stages_the_board_files_and_runs_every_command(tmp_path):
         ('WEIGHTS_FILE = "weights/gru.json"  # model weights (nlsoft-min deploy --weights sets '
          'this line)', 'WEIGHTS_FILE = "weights/gru.json"  # set by nlsoft-min deploy')]
     board = {f"/board/{name}": (stage / name).read_text() for name in ("config.py", "rig.py")}
+    board.update(mpvm.board_files(MICRO / "nlsoft", "/board/nlsoft"))  # the staged are fakes
     assert mpvm.run("import config, rig\nprint(config.WEIGHTS_FILE)", board) == \
         "weights/gru.json\n"  # the staged config.py is valid MicroPython
     doc = json.loads((stage / "path.json").read_text())

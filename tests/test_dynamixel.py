@@ -157,7 +157,7 @@ def test_builders_reject_what_protocol_1_cannot_say():
 
 # ------------------------------------------------------------------------ ticks
 def test_ticks_follow_config_py_and_clip_to_the_limits():
-    config_formula = [math.floor(512 + u * 1023 / math.radians(300) + 0.5)
+    config_formula = [math.floor(512 + u * 1024 / math.radians(300) + 0.5)
                       for u in (0.0, 0.3, -1.1, 2.0)]
     assert [dxl.u_to_ticks(u) for u in (0.0, 0.3, -1.1, 2.0)] == config_formula
     # config.py: the controller's -100 .. 50 deg map to 171 .. 683 ticks
@@ -171,8 +171,8 @@ def test_ticks_follow_config_py_and_clip_to_the_limits():
     assert dxl.deg_to_ticks(150.0) == 512 and dxl.deg_to_ticks(300.0) == 1023
     assert dxl.deg_to_ticks(-5.0) == 0 and dxl.deg_to_ticks(400.0) == 1023
     assert dxl.deg_to_ticks(200.0, lo=100, hi=600) == 600
-    assert dxl.ticks_to_deg(1023) == pytest.approx(300.0)
-    assert dxl.ticks_to_deg(512) == pytest.approx(150.0, abs=0.5 * 300 / 1023)
+    assert dxl.ticks_to_deg(1023) == pytest.approx(300.0 * 1023 / 1024)  # 300/1024 a tick
+    assert dxl.ticks_to_deg(512) == 150.0  # the centre, exactly
     rng = random.Random(SEED)
     for _ in range(200):  # the inverse to within half a tick, inside the range
         u_rad = rng.uniform(-2.5, 2.5)  # 500 -+ 489 ticks: inside 0 .. 1023

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MICRO = ROOT / "micropython"
 FAKES = Path(__file__).with_name("esp32_fakes.py")
 RUNTIMES = ("cpython", "micropython")
-TICKS_PER_RAD = 1023 / math.radians(300)  # RX-64: 1023 ticks over 300 deg
+TICKS_PER_RAD = 1024 / math.radians(300)  # RX-64: 300 deg / 1024 ticks a step
 PERIOD_US = 8333  # 1/120 s in whole microseconds
 CHAR_US = 174  # one 10-bit character at 57600 bit/s, rounded up: ceil(1e7 / 57600)
 ADC_FULL = 60000  # [read_u16 counts] twin sensor value 1.0 as fake ADC counts
@@ -120,6 +120,7 @@ def telemetry(lines):
 def test_sync_write_bytes_match_the_protocol(board):
     out = board("""
 import json, rig, fakes, config
+from nlsoft import dynamixel as dxl
 rec = fakes.Recorder()
 clock = fakes.FakeClock(0, rec)
 hw, uart = fakes.hardware(rec, clock, None)
@@ -128,7 +129,7 @@ hw.bus.goal([512, 317])
 hw.bus.torque(True)
 hw.bus.torque(False)
 hw.bus.moving_speed(100)
-manual = rig.sync_write_packet(30, 4, [(0, [0x10, 0x00, 0x50, 0x01]),
+manual = dxl.sync_write_packet(30, 4, [(0, [0x10, 0x00, 0x50, 0x01]),
                                        (1, [0x20, 0x02, 0x60, 0x03])])
 rec.dump(manual=list(manual), goal_state=[uart.goal[1], uart.goal[2]])
 """, board_files())
@@ -153,6 +154,7 @@ rec.dump(manual=list(manual), goal_state=[uart.goal[1], uart.goal[2]])
 def test_angle_to_tick_mapping_and_clipping(board):
     out = board("""
 import json, math, rig, config
+from nlsoft import dynamixel as dxl
 m = rig.ServoMap((512, 512), (1, -1), ((150, 700), (100, 900)))
 cases = [(0.0, 0.0), (0.5, 0.5), (-1.0, -1.0), (3.0, 3.0), (-3.0, -3.0)]
 errors = []
@@ -162,20 +164,20 @@ for bad in (float("nan"), float("inf")):
     except (ValueError, OverflowError) as e:
         errors.append(type(e).__name__)
 lo, hi = math.radians(-100.0), math.radians(50.0)
-unclipped = [round(config.SERVO_ZERO_TICKS[i] + config.SERVO_SIGN[i] * u * rig.TICKS_PER_RAD, 6)
+unclipped = [round(config.SERVO_ZERO_TICKS[i] + config.SERVO_SIGN[i] * u * dxl.TICKS_PER_RAD, 6)
              for i, u in ((0, lo), (0, hi), (1, lo), (1, hi))]
 print(json.dumps({"ticks": [m.ticks(u) for u in cases], "errors": errors,
-                  "per_rad": rig.TICKS_PER_RAD, "config_range": unclipped,
+                  "per_rad": dxl.TICKS_PER_RAD, "config_range": unclipped,
                   "limits": config.SERVO_TICK_LIMITS}))
 """, board_files())
-    # 1023 / (300 deg in rad) = 195.3786 ticks/rad; round half up, then clip:
-    # 512 + 0.5 * 195.379 = 609.69 -> 610, 512 - 97.69 = 414.31 -> 414;
-    # 512 - 195.38 = 316.62 -> 317, 512 + 195.38 = 707.38 -> 707; +-3 rad clip.
-    assert out["ticks"] == [[512, 512], [610, 414], [317, 707], [700, 100], [150, 900]]
-    assert out["errors"] == ["ValueError", "OverflowError"]
-    assert abs(out["per_rad"] - 195.37861) < 1e-5
+    # 1024 / (300 deg in rad) = 195.5696 ticks/rad; round half up, then clip:
+    # 512 + 0.5 * 195.570 = 609.78 -> 610, 512 - 97.78 = 414.22 -> 414;
+    # 512 - 195.57 = 316.43 -> 316, 512 + 195.57 = 707.57 -> 708; +-3 rad clip.
+    assert out["ticks"] == [[512, 512], [610, 414], [316, 708], [700, 100], [150, 900]]
+    assert out["errors"] == ["ValueError", "ValueError"]
+    assert abs(out["per_rad"] - 195.56959) < 1e-5
     # config.py's limits hold the controller's whole range (-100 .. 50 deg) unclipped.
-    assert out["config_range"] == [171.0, 682.5, 171.0, 682.5]
+    assert out["config_range"] == [170.666667, 682.666667, 170.666667, 682.666667]
     for (lo, hi), (a, b) in zip(out["limits"], [out["config_range"][:2],
                                                 out["config_range"][2:]]):
         assert lo < a and b < hi
@@ -231,10 +233,10 @@ app.calibrate()
 rec.dump(before=before, stored=rig.Storage("").read_json("calibration.json"),
          max_raw=app.max_raw, reads=feed.reads)
 """, board_files("fc", eight_path("fc", 10)))
-    # Servo 1's goals over the poses: -70, -90, 40, 30 deg -> 273, 205, 648, 614 ticks
-    # (512 + deg * 1023/300, rounded); the ramps lie in between, so the extremes are
-    # 205 and 648 ticks.
-    expected = [b + (648 if g > 0 else -205 if g < 0 else 0) for b, g in zip(base, gain)]
+    # Servo 1's goals over the poses: -70, -90, 40, 30 deg -> 273, 205, 649, 614 ticks
+    # (512 + deg * 1024/300, rounded); the ramps lie in between, so the extremes are
+    # 205 and 649 ticks.
+    expected = [b + (649 if g > 0 else -205 if g < 0 else 0) for b, g in zip(base, gain)]
     assert out["before"] is None
     assert out["max_raw"] == expected and out["stored"]["max_raw"] == expected
     reads = len(CAL_POSES_DEG) * (12 + 6)  # 0.1 s ramp + 0.05 s dwell at 120 Hz per pose
@@ -245,8 +247,8 @@ rec.dump(before=before, stored=rig.Storage("").read_json("calibration.json"),
     assert writes[:2] == [(24, {1: 1, 2: 1}), (32, {1: 100, 2: 100})]
     goals = [g for addr, g in writes[2:]]
     assert len(goals) == reads and all(addr == 30 for addr, _ in writes[2:])
-    assert {g[1] for g in goals} >= {273, 205, 648, 614} and max(g[1] for g in goals) == 648
-    assert goals[-1] == {1: 273, 2: 359}  # -45 deg: 512 - 153.45 = 358.55 -> 359
+    assert {g[1] for g in goals} >= {273, 205, 649, 614} and max(g[1] for g in goals) == 649
+    assert goals[-1] == {1: 273, 2: 358}  # -45 deg: 512 - 153.6 = 358.4 -> 358
     assert out["feeds"] == reads
 
 
