@@ -4,7 +4,7 @@ The recording closed the loop on the twin with nlsoft_min; here the recorded sen
 and references go through this port's controller and its commands are compared with
 the recorded ones. ``nlsoft-min golden verify`` runs it under CPython
 (``python3 replay.py FILE ... [--steps K]``, backend numpy) and under the MicroPython
-interpreter (``replay.main([...])``, backend purenp). Each file gives one JSON line:
+interpreter (``replay.main_async([...])`` as an asyncio task, backend purenp). Each file gives one JSON line:
 file, model, mode, steps, max_abs_du_rad, step_ms (mean per control step), backend.
 Not copied to the board (``nlsoft-min deploy``).
 """
@@ -16,6 +16,9 @@ import time
 from nlsoft.backend import NAME
 from nlsoft.controller import Controller, ControllerConfig
 from nlsoft.model import model_from_dict
+
+COLLECT_EVERY = 5  # [steps] between garbage collections in main_async
+COLLECT_S = 0.02  # [s] the pause that lets it run (1 ms did not: nlsoft_min/footprint.py)
 
 
 def _now_us():
@@ -39,37 +42,64 @@ def window(reference_mm, k, N):
     return [reference_mm[min(k + i, last)] for i in range(N)]
 
 
-def replay(doc, steps=None):
-    """The commands [[u0, u1], ...] [rad] and the mean step time [ms]."""
+def steps_of(doc, steps=None):
+    """Replay ``doc``: yields (u [u0, u1] [rad], step time [us]) per recorded step."""
     model = model_from_dict(doc["weights"], "golden weights")
     config = ControllerConfig(**{k: (tuple(v) if isinstance(v, list) else v)
                                  for k, v in doc["config"].items()})
     ctl = Controller(model, config)
     ctl.reset(doc["u0_rad"], doc["y0_mm"])
     sensors = doc["sensors"] if steps is None else doc["sensors"][:steps]
-    out, total_us = [], 0
     for k in range(len(sensors)):
         ref = window(doc["reference_mm"], k, config.N)
         t0 = _now_us()
         u = ctl.step(sensors[k], ref)
-        total_us += _elapsed_us(t0)
-        out.append([float(u[0]), float(u[1])])
-    return out, total_us / 1000.0 / max(len(sensors), 1)
+        yield [float(u[0]), float(u[1])], _elapsed_us(t0)
+
+
+def _report(path, doc, u, total_us):
+    worst = 0.0
+    for k in range(len(u)):
+        for i in range(2):
+            worst = max(worst, abs(u[k][i] - doc["u_rad"][k][i]))
+    print(json.dumps({"file": path.split("/")[-1], "model": doc["model"], "mode": doc["mode"],
+                      "steps": len(u), "max_abs_du_rad": worst,
+                      "step_ms": total_us / 1000.0 / max(len(u), 1), "backend": NAME}))
+
+
+def _load(path):
+    with open(path) as f:
+        return json.load(f)
 
 
 def main(paths, steps=None):
+    """CPython: replay each file, one JSON line each."""
     for path in paths:
-        with open(path) as f:
-            doc = json.load(f)
-        u, step_ms = replay(doc, steps)
-        worst = 0.0
-        for k in range(len(u)):
-            for i in range(2):
-                worst = max(worst, abs(u[k][i] - doc["u_rad"][k][i]))
-        name = path.split("/")[-1]
-        print(json.dumps({"file": name, "model": doc["model"], "mode": doc["mode"],
-                          "steps": len(u), "max_abs_du_rad": worst, "step_ms": step_ms,
-                          "backend": NAME}))
+        doc = _load(path)
+        u, total_us = [], 0
+        for u_k, dt_us in steps_of(doc, steps):
+            u.append(u_k)
+            total_us += dt_us
+        _report(path, doc, u, total_us)
+
+
+async def main_async(paths, steps=None):
+    """MicroPython's WebAssembly build: the same, as an asyncio task that hands control
+    back to JavaScript every COLLECT_EVERY steps, the only moment its garbage collector
+    runs (without it the heap fills within an episode)."""
+    import asyncio
+    import gc
+
+    for path in paths:
+        doc = _load(path)
+        u, total_us = [], 0
+        for u_k, dt_us in steps_of(doc, steps):
+            u.append(u_k)
+            total_us += dt_us
+            if len(u) % COLLECT_EVERY == 0:
+                gc.collect()
+                await asyncio.sleep(COLLECT_S)
+        _report(path, doc, u, total_us)
 
 
 if __name__ == "__main__":

@@ -458,7 +458,7 @@ def cmd_footprint(args) -> int:
 
 
 def cmd_hil(args) -> int:
-    from nlsoft_min import hil
+    from nlsoft_min import hil  # POSIX ptys (tty): imported by the commands that use them
 
     if (args.port is None) == (not args.simulate_device):
         raise InputError("hil: give --port PORT or --simulate-device (one of them)")
@@ -475,7 +475,7 @@ def cmd_hil(args) -> int:
 
 
 def cmd_log(args) -> int:
-    from nlsoft_min import hil
+    from nlsoft_min import hil  # as in cmd_hil
 
     _check_out(args.out, (".csv", ".npz"))
     doc = hil.record(args.port, args.out, args.seconds, log=_log)

@@ -66,9 +66,8 @@ FLOAT32_TOLERANCE_RAD = 1e-3  # float32 against float64 (an RX-64 step is ~5e-3 
 CONFIG_KEYS = ("N", "N1", "N2", "Nc", "Q", "Lam", "s", "eps", "mode", "iterations",
                "u_min_rad", "u_max_rad", "sensor_range")
 RUNTIMES = ("nlsoft_min", "micropython-cpython", "micropython-mp")
-# MicroPython heap of a replay: purenp's boxed floats for the stencil's 2pN rows fragment
-# 8 MB over a whole episode (MemoryError in fc/stencil); no ESP32 has that much.
-REPLAY_HEAP_BYTES = 32 * 1024 * 1024
+# MicroPython heap of a replay (micropython/replay.py collects every few steps).
+REPLAY_HEAP_BYTES = 8 * 1024 * 1024
 
 
 def golden_path(neutral_mm) -> RefPath:
@@ -236,7 +235,8 @@ def _micropython_mp(files, steps):
     def one(f):
         vm_files = dict(board)
         vm_files[f"/golden/{Path(f).name}"] = Path(f).read_text()
-        code = f"import replay\nreplay.main([{f'/golden/{Path(f).name}'!r}], {steps!r})\n"
+        code = ("import asyncio, replay\nasyncio.create_task(replay.main_async("
+                f"[{f'/golden/{Path(f).name}'!r}], {steps!r}))\n")
         return _results(mpvm.run(code, vm_files, heap_bytes=REPLAY_HEAP_BYTES,
                                  timeout_s=3600.0))
 
