@@ -5,7 +5,8 @@ and references go through this port's controller and its commands are compared w
 the recorded ones. ``nlsoft-min golden verify`` runs it under CPython
 (``python3 replay.py FILE ... [--steps K]``, backend numpy) and under the MicroPython
 interpreter (``replay.main_async([...])`` as an asyncio task, backend purenp). Each file gives one JSON line:
-file, model, mode, steps, max_abs_du_rad, step_ms (mean per control step), backend.
+file, model, mode, steps, max_abs_du_rad (free replay), step_max_abs_du_rad (each
+step from the recorded state), step_ms (mean per control step), backend.
 Not copied to the board (``nlsoft-min deploy``).
 """
 
@@ -13,7 +14,7 @@ import json
 import sys
 import time
 
-from nlsoft.backend import NAME
+from nlsoft.backend import NAME, np
 from nlsoft.controller import Controller, ControllerConfig
 from nlsoft.model import model_from_dict
 
@@ -42,8 +43,26 @@ def window(reference_mm, k, N):
     return [reference_mm[min(k + i, last)] for i in range(N)]
 
 
-def steps_of(doc, steps=None):
-    """Replay ``doc``: yields (u [u0, u1] [rad], step time [us]) per recorded step."""
+def set_recorded_state(ctl, doc, k):
+    """The state the recording had before step k (as nlsoft_min.golden.set_recorded_state)."""
+    if ctl.config.Nc != 1:
+        raise ValueError("a recorded state needs Nc = 1 (the warm start is not recorded)")
+    u_hist = [doc["u_rad"][k - 1 - i] if k - 1 - i >= 0 else doc["u0_rad"]
+              for i in range(ctl.u_past.shape[0])]
+    y_hist = [doc["y_hat_mm"][k - 1 - i] if k - 1 - i >= 0 else doc["y0_mm"]
+              for i in range(ctl.y_past.shape[0])]
+    dtype = ctl.model.dtype
+    ctl.u_past = np.array(u_hist, dtype=dtype)  # (n_d - 1, m)
+    ctl.y_past = np.array(y_hist, dtype=dtype)  # (d_d, n)
+    ctl.u_last = np.array(u_hist[0], dtype=dtype)
+    ctl.y_hat = np.array(y_hist[0], dtype=dtype)
+    ctl.U = np.array(u_hist[0], dtype=dtype)
+    ctl.l_last = np.array(doc["sensors"][k - 1], dtype=dtype) if k > 0 else None
+
+
+def steps_of(doc, steps=None, recorded_state=False):
+    """Replay ``doc``: yields (u [u0, u1] [rad], step time [us]) per recorded step; with
+    ``recorded_state`` each step starts from the recording's state, not the replay's."""
     model = model_from_dict(doc["weights"], "golden weights")
     config = ControllerConfig(**{k: (tuple(v) if isinstance(v, list) else v)
                                  for k, v in doc["config"].items()})
@@ -52,18 +71,26 @@ def steps_of(doc, steps=None):
     sensors = doc["sensors"] if steps is None else doc["sensors"][:steps]
     for k in range(len(sensors)):
         ref = window(doc["reference_mm"], k, config.N)
+        if recorded_state:
+            set_recorded_state(ctl, doc, k)
         t0 = _now_us()
         u = ctl.step(sensors[k], ref)
         yield [float(u[0]), float(u[1])], _elapsed_us(t0)
 
 
-def _report(path, doc, u, total_us):
+def _worst(u, doc):
     worst = 0.0
     for k in range(len(u)):
         for i in range(2):
             worst = max(worst, abs(u[k][i] - doc["u_rad"][k][i]))
+    return worst
+
+
+def _report(path, doc, u, u_step, total_us):
+    """One JSON line: the free replay's and the per-step replay's max |du| [rad]."""
     print(json.dumps({"file": path.split("/")[-1], "model": doc["model"], "mode": doc["mode"],
-                      "steps": len(u), "max_abs_du_rad": worst,
+                      "steps": len(u), "max_abs_du_rad": _worst(u, doc),
+                      "step_max_abs_du_rad": _worst(u_step, doc),
                       "step_ms": total_us / 1000.0 / max(len(u), 1), "backend": NAME}))
 
 
@@ -80,7 +107,8 @@ def main(paths, steps=None):
         for u_k, dt_us in steps_of(doc, steps):
             u.append(u_k)
             total_us += dt_us
-        _report(path, doc, u, total_us)
+        u_step = [u_k for u_k, _ in steps_of(doc, steps, recorded_state=True)]
+        _report(path, doc, u, u_step, total_us)
 
 
 async def main_async(paths, steps=None):
@@ -92,14 +120,19 @@ async def main_async(paths, steps=None):
 
     for path in paths:
         doc = _load(path)
-        u, total_us = [], 0
+        u, u_step, total_us = [], [], 0
         for u_k, dt_us in steps_of(doc, steps):
             u.append(u_k)
             total_us += dt_us
             if len(u) % COLLECT_EVERY == 0:
                 gc.collect()
                 await asyncio.sleep(COLLECT_S)
-        _report(path, doc, u, total_us)
+        for u_k, _ in steps_of(doc, steps, recorded_state=True):
+            u_step.append(u_k)
+            if len(u_step) % COLLECT_EVERY == 0:
+                gc.collect()
+                await asyncio.sleep(COLLECT_S)
+        _report(path, doc, u, u_step, total_us)
 
 
 if __name__ == "__main__":

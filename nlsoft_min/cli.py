@@ -406,7 +406,7 @@ def cmd_golden(args) -> int:
     report = golden.verify(args.files or None, args.steps, tuple(args.runtimes),
                            log=_log)
     _write_json(args.json, report)
-    keys = ("files", "max_abs_du_rad", "float32_step_max_abs_du_rad",
+    keys = ("files", "max_abs_du_rad", "step_max_abs_du_rad", "float32_step_max_abs_du_rad",
             "float32_free_max_abs_du_rad", "passed")
     print(json.dumps({k: report[k] for k in keys if k in report}))
     if not report["passed"]:

@@ -15,7 +15,9 @@ closes the loop), through
   (b) micropython/nlsoft under CPython with numpy (``python3 micropython/replay.py``),
   (c) micropython/nlsoft under the real MicroPython interpreter (mpvm), whose
       backend there is the pure-Python one,
-and reports max |u - u_recorded| per runtime, which must be <= TOLERANCE_RAD; and the
+and reports max |u - u_recorded| per runtime, which must be <= TOLERANCE_RAD (and, for
+each step started from the recorded state, ``step_deviation``, the same figure without
+the growth the replay's own feedback can add); and the
 float32 deviation, nlsoft_min computing in float32, the arithmetic of an ESP32's
 single-precision floats, two ways: per step from the same history (held to
 FLOAT32_TOLERANCE_RAD) and over the free-running replay (reported: there the solver's
@@ -111,6 +113,7 @@ def record_episode(name: str, mode: str, weights_dir) -> dict:
         "reference_mm": run["reference_mm"].tolist(),  # row k: y_ref of sample k+1
         "sensors": run["sensors"].tolist(),  # row k: l_k, read before u_k
         "u_rad": run["u_rad"].tolist(),  # row k: u_k
+        "y_hat_mm": run["y_hat_mm"].tolist(),  # row k: y_hat_{k+1}, the estimate after step k
     }
 
 
@@ -147,7 +150,8 @@ def read(path) -> dict:
         raise InputError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise InputError(f"{path}: not an nlsoft-min golden file (no \"format\": \"{FORMAT}\")")
-    for key in ("config", "weights", "u0_rad", "y0_mm", "reference_mm", "sensors", "u_rad"):
+    for key in ("config", "weights", "u0_rad", "y0_mm", "reference_mm", "sensors", "u_rad",
+                "y_hat_mm"):
         if key not in doc:
             raise InputError(f"{path}: missing key '{key}'")
     return doc
@@ -174,6 +178,39 @@ def replay(doc, steps: int | None = None, dtype=np.float64):
 
 
 CONTROLLER_STATE = ("u_last", "u_past", "y_past", "y_hat", "U", "l_last")  # what step() reads
+
+
+def set_recorded_state(ctl, doc, k: int) -> None:
+    """Put the controller in the state the recording had before step k: past commands
+    from u_rad, past estimates from y_hat_mm, the reset pose before the first (Nc = 1:
+    the warm start U is then the last command). micropython/replay.py mirrors it."""
+    if ctl.config.Nc != 1:
+        raise ValueError("a recorded state needs Nc = 1 (the warm start is not recorded)")
+    u_hist = [doc["u_rad"][k - 1 - i] if k - 1 - i >= 0 else doc["u0_rad"]
+              for i in range(ctl.u_past.shape[0])]
+    y_hist = [doc["y_hat_mm"][k - 1 - i] if k - 1 - i >= 0 else doc["y0_mm"]
+              for i in range(ctl.y_past.shape[0])]
+    dtype = ctl.model.dtype
+    ctl.u_past = np.array(u_hist, dtype=dtype)  # (n_d - 1, m)
+    ctl.y_past = np.array(y_hist, dtype=dtype)  # (d_d, n)
+    ctl.u_last = np.array(u_hist[0], dtype=dtype)
+    ctl.y_hat = np.array(y_hist[0], dtype=dtype)
+    ctl.U = np.array(u_hist[0], dtype=dtype)
+    ctl.l_last = np.array(doc["sensors"][k - 1], dtype=dtype) if k > 0 else None
+
+
+def step_deviation(doc, steps: int | None = None) -> float:
+    """max |u - u_recorded| [rad] of single steps, each from the recorded state
+    (``set_recorded_state``): the arithmetic's own difference, without the growth a
+    free replay's feedback through the controller's state can add."""
+    ctl = Controller(model_from_dict(doc["weights"], "golden weights"), _config(doc))
+    ctl.reset(doc["u0_rad"], doc["y0_mm"])
+    worst = 0.0
+    for k, l_k in enumerate(doc["sensors"][:steps]):
+        set_recorded_state(ctl, doc, k)
+        u = ctl.step(l_k, window(doc["reference_mm"], k, ctl.config.N))
+        worst = max(worst, float(np.max(np.abs(u - np.array(doc["u_rad"][k])))))
+    return worst
 
 
 def float32_step_deviation(doc, steps: int | None = None) -> float:
@@ -273,6 +310,8 @@ def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: boo
         for name, doc in docs.items():
             t0 = time.perf_counter()
             episodes[name]["max_abs_du_rad"]["nlsoft_min"] = _deviation(replay(doc, steps), doc)
+            episodes[name].setdefault("step_max_abs_du_rad", {})["nlsoft_min"] = \
+                step_deviation(doc, steps)
             if log:
                 log(f"nlsoft_min {name}: {time.perf_counter() - t0:.1f} s")
     if float32:
@@ -287,14 +326,19 @@ def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: boo
         t0 = time.perf_counter()
         for name, res in run(files, steps).items():
             episodes[name]["max_abs_du_rad"][runtime] = res["max_abs_du_rad"]
+            episodes[name].setdefault("step_max_abs_du_rad", {})[runtime] = \
+                res["step_max_abs_du_rad"]
             episodes[name].setdefault("step_ms", {})[runtime] = res["step_ms"]
             episodes[name].setdefault("backend", {})[runtime] = res["backend"]
         if log:
             log(f"{runtime}: {time.perf_counter() - t0:.1f} s")
     worst = {r: max(e["max_abs_du_rad"].get(r, 0.0) for e in episodes.values())
              for r in runtimes}
+    step_worst = {r: max(e.get("step_max_abs_du_rad", {}).get(r, 0.0)
+                         for e in episodes.values()) for r in runtimes}
     report = {"files": len(files), "steps_per_file": steps, "tolerance_rad": TOLERANCE_RAD,
-              "max_abs_du_rad": worst, "episodes": episodes}
+              "max_abs_du_rad": worst, "step_max_abs_du_rad": step_worst,
+              "episodes": episodes}
     missing = [(n, r) for n, e in episodes.items() for r in runtimes
                if r not in e["max_abs_du_rad"]]
     passed = not missing and all(v <= TOLERANCE_RAD for v in worst.values())

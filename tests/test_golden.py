@@ -51,6 +51,8 @@ def test_nlsoft_min_and_the_port_under_cpython_replay_every_episode_exactly():
     for name, episode in report["episodes"].items():
         for runtime, du in episode["max_abs_du_rad"].items():
             assert du <= golden.TOLERANCE_RAD, (name, runtime, du)
+        assert episode["step_max_abs_du_rad"] == {"nlsoft_min": 0.0,
+                                                  "micropython-cpython": 0.0}, name
         assert episode["backend"]["micropython-cpython"] == "numpy"
     assert report["float32_step_max_abs_du_rad"] <= golden.FLOAT32_TOLERANCE_RAD, report
     assert report["float32_free_max_abs_du_rad"] >= report["float32_step_max_abs_du_rad"]
@@ -64,6 +66,8 @@ def test_the_port_under_micropython_replays_every_episode():
         assert episode["backend"]["micropython-mp"] == "purenp"
         du = episode["max_abs_du_rad"]["micropython-mp"]
         assert du <= golden.TOLERANCE_RAD, (name, du)
+        du = episode["step_max_abs_du_rad"]["micropython-mp"]
+        assert du <= golden.TOLERANCE_RAD, (name, du)
 
 
 def test_the_port_under_micropython_replays_a_whole_episode():
@@ -72,6 +76,7 @@ def test_the_port_under_micropython_replays_a_whole_episode():
     episode = report["episodes"][MP_FULL]
     assert episode["steps"] == len(golden.read(golden.GOLDEN_DIR / MP_FULL)["u_rad"])
     assert episode["max_abs_du_rad"]["micropython-mp"] <= golden.TOLERANCE_RAD, episode
+    assert episode["step_max_abs_du_rad"]["micropython-mp"] <= golden.TOLERANCE_RAD, episode
 
 
 def test_verify_fails_on_a_tampered_recording(tmp_path, docs):
