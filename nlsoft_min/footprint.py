@@ -179,8 +179,7 @@ def make_controller(controller_module, model_module, job):
     """A controller of ``controller_module`` (nlsoft_min's or the port's) on the job's
     weights and settings, reset at its start."""
     m = model_module.model_from_dict(job["weights"], "golden weights")
-    config = controller_module.ControllerConfig(
-        **{k: (tuple(v) if isinstance(v, list) else v) for k, v in job["config"].items()})
+    config = controller_module.ControllerConfig(**golden.settings(job["config"]))
     ctl = controller_module.Controller(m, config)
     ctl.reset(job["u0_rad"], job["y0_mm"])
     return ctl

@@ -166,14 +166,11 @@ def window(reference_mm, k: int, N: int):
 
 def replay(doc, steps: int | None = None, dtype=np.float64):
     """The commands (T, 2) nlsoft_min computes from the recorded sensors and references."""
-    model = model_from_dict(doc["weights"], "golden weights", dtype=dtype)
-    config = _config(doc)
-    ctl = Controller(model, config)
-    ctl.reset(doc["u0_rad"], doc["y0_mm"])
+    ctl = controller(doc, dtype)
     sensors = doc["sensors"][:steps]
     u = np.zeros((len(sensors), 2))
     for k, l_k in enumerate(sensors):
-        u[k] = ctl.step(l_k, window(doc["reference_mm"], k, config.N))
+        u[k] = ctl.step(l_k, window(doc["reference_mm"], k, ctl.config.N))
     return u
 
 
@@ -203,8 +200,7 @@ def step_deviation(doc, steps: int | None = None) -> float:
     """max |u - u_recorded| [rad] of single steps, each from the recorded state
     (``set_recorded_state``): the arithmetic's own difference, without the growth a
     free replay's feedback through the controller's state can add."""
-    ctl = Controller(model_from_dict(doc["weights"], "golden weights"), _config(doc))
-    ctl.reset(doc["u0_rad"], doc["y0_mm"])
+    ctl = controller(doc)
     worst = 0.0
     for k, l_k in enumerate(doc["sensors"][:steps]):
         set_recorded_state(ctl, doc, k)
@@ -223,13 +219,7 @@ def float32_step_deviation(doc, steps: int | None = None) -> float:
     stencil) can grow from any perturbation; ``replay(doc, dtype=np.float32)`` measures
     that one.
     """
-    ctls = []
-    for dtype in (np.float64, np.float32):
-        model = model_from_dict(doc["weights"], "golden weights", dtype=dtype)
-        ctl = Controller(model, _config(doc))
-        ctl.reset(doc["u0_rad"], doc["y0_mm"])
-        ctls.append(ctl)
-    c64, c32 = ctls
+    c64, c32 = controller(doc, np.float64), controller(doc, np.float32)
     worst = 0.0
     for k, l_k in enumerate(doc["sensors"][:steps]):
         for name in CONTROLLER_STATE:
@@ -240,9 +230,18 @@ def float32_step_deviation(doc, steps: int | None = None) -> float:
     return worst
 
 
-def _config(doc) -> ControllerConfig:
-    return ControllerConfig(**{k: (tuple(v) if isinstance(v, list) else v)
-                               for k, v in doc["config"].items()})
+def settings(config_doc) -> dict:
+    """A recording's "config" as ControllerConfig keyword arguments (JSON lists to tuples)."""
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in config_doc.items()}
+
+
+def controller(doc, dtype=np.float64) -> Controller:
+    """The recording's controller (its weights and settings, in ``dtype``), reset at its
+    start."""
+    ctl = Controller(model_from_dict(doc["weights"], "golden weights", dtype=dtype),
+                     ControllerConfig(**settings(doc["config"])))
+    ctl.reset(doc["u0_rad"], doc["y0_mm"])
+    return ctl
 
 
 def _deviation(u, doc) -> float:
