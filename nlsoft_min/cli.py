@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import replace
@@ -26,10 +27,13 @@ from nlsoft_min.model import ARCHITECTURES, FLASH_LIMIT_BYTES, describe, load_mo
 from nlsoft_min.train import TrainConfig, evaluate, train
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"  # the shipped weights
-SHIPPED_DATA = {"repeats": 40, "seed": 1}  # `nlsoft-min train-all` collects this data set
-# Training seeds of the shipped weights. GRUs trained with seeds 0 and 1 sent servo 1 into
-# its slack range in the first Newton steps on the Eight and stayed stuck there; seed 2's
-# tracked (docs/results.md). The seed is the only difference.
+# `nlsoft-min train-all` collects this data set. With loads hung on and off (up to 150 g,
+# beyond the paper's 137 g) every model tracked the nominal twin as well or better, and
+# with 50 g hung on far better, than trained without (docs/results.md, "Robustness").
+SHIPPED_DATA = {"repeats": 40, "seed": 1, "max_load_g": 150.0}
+# Training seeds of the shipped weights. On the unloaded data set, GRUs trained with seeds
+# 0 and 1 sent servo 1 into its slack range in the first Newton steps on the Eight and
+# stayed stuck there; seed 2's tracked (docs/results.md). The seed was the only difference.
 SHIPPED_SEEDS = {"fc": 0, "gru": 2, "lstm": 0}
 DEMO_DATA = {"repeats": 2, "seed": 2026}  # a fresh twin run, unseen in training
 DEMO_RUN = {"weights": "gru", "path": "eight", "seconds": 20.0}  # `nlsoft-min demo`
@@ -73,12 +77,18 @@ def _positive(name, value):
         raise InputError(f"{name} {value}: must be at least 1")
 
 
+def _mass(name, value_g):
+    if not (math.isfinite(value_g) and value_g >= 0):
+        raise InputError(f"{name} {value_g}: must be a finite mass >= 0 [g]")
+
+
 # ------------------------------------------------------------------------ commands
 def cmd_collect(args) -> int:
     _positive("--repeats", args.repeats)
     _check_out(args.out, (".csv", ".npz"))
     t0 = time.time()
-    dataset = data.collect(args.repeats, args.seed, log=_log)
+    _mass("--max-load-g", args.max_load_g)
+    dataset = data.collect(args.repeats, args.seed, log=_log, max_load_g=args.max_load_g)
     data.save(dataset, args.out)
     _log(f"collect: wrote {len(dataset)} samples ({len(dataset) * data.DT_S / 60:.1f} min "
          f"of twin time) to {args.out} in {time.time() - t0:.1f} s")
@@ -134,11 +144,13 @@ def cmd_train_all(args) -> int:
     for name in names:
         if name not in ARCHITECTURES:
             raise InputError(f"--models {name!r}: choose from {', '.join(ARCHITECTURES)}")
-    dataset = data.collect(args.repeats, args.data_seed, log=_log)
+    _mass("--max-load-g", args.max_load_g)
+    dataset = data.collect(args.repeats, args.data_seed, log=_log, max_load_g=args.max_load_g)
     provenance = {"data": {"source": "twin", "repeats": args.repeats, "seed": args.data_seed,
-                           "samples": len(dataset),
+                           "max_load_g": args.max_load_g, "samples": len(dataset),
                            "command": f"nlsoft-min collect --repeats {args.repeats} "
-                                      f"--seed {args.data_seed}"}}
+                                      f"--seed {args.data_seed} "
+                                      f"--max-load-g {args.max_load_g:g}"}}
     reports = {}
     for name in names:
         seed = SHIPPED_SEEDS[name] if args.seed is None else args.seed
@@ -491,6 +503,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="run the three-stage excitation on the twin and log it")
     p.add_argument("--repeats", type=int, default=SHIPPED_DATA["repeats"])
     p.add_argument("--seed", type=int, default=SHIPPED_DATA["seed"])
+    p.add_argument("--max-load-g", type=float, default=SHIPPED_DATA["max_load_g"],
+                   help="hang loads of up to this mass [g] on and off at random (0: none)")
     p.add_argument("--out", required=True, help="FILE.csv or FILE.npz")
     p.set_defaults(func=cmd_collect)
 
@@ -518,6 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train-all", help="collect the shipped data set and train fc, gru, lstm")
     p.add_argument("--repeats", type=int, default=SHIPPED_DATA["repeats"])
     p.add_argument("--data-seed", type=int, default=SHIPPED_DATA["seed"])
+    p.add_argument("--max-load-g", type=float, default=SHIPPED_DATA["max_load_g"],
+                   help="hang loads of up to this mass [g] on and off at random (0: none)")
     p.add_argument("--models", nargs="+", help="only these of fc, gru, lstm (default: all)")
     p.add_argument("--out-dir", default=str(WEIGHTS_DIR))
     train_options(p)

@@ -26,7 +26,7 @@ import os
 import warnings
 import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +51,7 @@ NPZ_ARRAYS = {"t": None, "u": M_SERVOS, "l": W_SENSORS, "y": N_AXES}
 EPISODE_GAP = 1.5  # a step of t above EPISODE_GAP * DT_S (or t not increasing) starts an episode
 PROGRESS_EVERY = 0.1  # collect() logs a progress line every 10 % of its steps
 EXCITATION_STREAM = 1  # second seed word of the excitation's generator: (seed, 1)
+LOAD_STREAM = 2  # second seed word of the load schedule's generator: (seed, 2)
 
 
 @dataclass
@@ -124,6 +125,7 @@ def collect(
     seed: int,
     params: PlantParams | None = None,
     log: Callable[[str], None] | None = None,
+    max_load_g: float = 0.0,
 ) -> Dataset:
     """Run ``repeats`` repeats of the excitation on the simulated plant; one episode each.
 
@@ -137,14 +139,19 @@ def collect(
         seed: seeds the plants' noise and the excitation's random stage 3.
         params: plant parameters (limits, start pose, load, noise); default PlantParams().
         log: called with progress lines ("collect: 40% (2880/7200 steps)"), if given.
+        max_load_g: loads up to this mass [g] are hung on and off at random times
+            (excitation.load_schedule), each repeat its own, on top of ``params.load_g``;
+            0 hangs none. ``params`` itself is not changed.
     Returns:
         Dataset of repeats * T rows, episode after episode, t restarting at 0 in each.
     """
-    p = params if params is not None else PlantParams()
-    # The excitation draws from its own stream, independent of the plant's noise.
+    p = replace(params) if params is not None else PlantParams()
+    base_load_g = p.load_g
+    # The excitation and the loads draw from their own streams, independent of the noise.
     U = excitation.sequence(repeats, (seed, EXCITATION_STREAM), p.u_min_rad, p.u_max_rad,
                             p.u_start_rad, DT_S)
     R, T, _ = U.shape  # (R, T, m)
+    loads_g = excitation.load_schedule(R, T, (seed, LOAD_STREAM), max_load_g, DT_S)  # (R, T)
     plant = SoftActuator(p, seed=seed, batch=R)
     sensors = np.empty((R, T, W_SENSORS))
     position_mm = np.empty((R, T, N_AXES))
@@ -153,6 +160,8 @@ def collect(
     for k in range(T):
         sensors[:, k] = obs.sensors  # l_t, read before u_t acts
         position_mm[:, k] = obs.position_mm  # y_t
+        if max_load_g > 0:
+            p.load_g = base_load_g + loads_g[:, k]  # (R,) one load per plant
         obs = plant.step(U[:, k])  # u_t applied during [t, t+1)
         if log is not None and ((k + 1) % every == 0 or k + 1 == T):
             log(f"collect: {100 * (k + 1) // T}% ({k + 1}/{T} steps)")

@@ -65,6 +65,13 @@ STAGE3_AT_START_SHARE = 0.2  # share of levels exactly at the start pose: every 
 # run starts at rest there, and without such rests the models learned a drift of 1-3 mm
 # per 100 ms at rest at the start pose (docs/controller.md)
 
+# Loads hung on during collection (the rig's operator hangs weights on and off; FACTS.md,
+# "Coverage matters"): without them the models never see the sensors of a loaded mesh and
+# the controller cannot tell a load from a move (docs/results.md, "Robustness").
+LOAD_HOLD_S = (2.0, 8.0)  # [s] uniform time a load stays on or off: long next to the mesh's
+# ~0.1 s settling, short enough for ~10 changes per 60 s repeat
+LOAD_OFF_SHARE = 0.8  # share of segments with no load, so the unloaded mesh dominates
+
 
 def _samples(duration_s: float, dt_s: float) -> int:
     """Number of samples in a stage of ``duration_s`` at period ``dt_s``."""
@@ -218,3 +225,24 @@ def sequence(
     return np.stack(
         [one_repeat(rng, u_min_rad, u_max_rad, u_start_rad, dt_s) for _ in range(int(repeats))]
     )
+
+
+def load_schedule(repeats: int, T: int, seed, max_load_g: float, dt_s: float = DT_S) -> np.ndarray:
+    """Mass at the end effector [g] per repeat and sample: (repeats, T), piecewise constant.
+
+    Each segment lasts uniform(LOAD_HOLD_S) and carries no load with probability
+    LOAD_OFF_SHARE, otherwise uniform(0, max_load_g) grams; ``max_load_g`` = 0 gives all
+    zeros. Drawn from ``np.random.default_rng(seed)``, independent of the commands.
+    """
+    if not (np.isfinite(max_load_g) and max_load_g >= 0):
+        raise InputError(f"max_load_g = {max_load_g!r}: must be a finite mass >= 0 [g]")
+    rng = np.random.default_rng(seed)
+    loads_g = np.zeros((int(repeats), int(T)))  # (R, T)
+    for r in range(int(repeats)):
+        k = 0
+        while k < T:  # one pass per segment (~10 per repeat)
+            n_hold = max(1, _samples(rng.uniform(*LOAD_HOLD_S), dt_s))
+            if rng.random() >= LOAD_OFF_SHARE:
+                loads_g[r, k:k + n_hold] = rng.uniform(0.0, max_load_g)
+            k += n_hold
+    return loads_g

@@ -83,7 +83,7 @@ CALIBRATION_HOLD_S = 0.4
 class PlantParams:
     """Parameters a user may change, at any time (each step reads them afresh)."""
 
-    load_g: float = 0.0  # mass hung at the end effector [g]; the paper's disturbance is 137 g
+    load_g: float = 0.0  # mass hung at the end effector [g], or (B,) one per plant; paper: 137 g
     stiffness_scale: float = 1.0  # multiplies mesh stiffness (ageing, temperature)
     hysteresis_scale: float = 1.0  # multiplies the Bouc-Wen hysteretic force
     creep_scale: float = 1.0  # multiplies the Maxwell creep branches
@@ -193,11 +193,12 @@ class SoftActuator:
         p = self.params
         n_sub = max(1, int(round(p.substeps * duration_s / DT_S)))
         h = duration_s / n_sub
-        mass_kg = M_EE_KG + p.load_g / 1000.0
+        load_kg = np.reshape(np.asarray(p.load_g, dtype=float), (-1, 1)) / 1000.0  # (1|B, 1)
+        mass_kg = M_EE_KG + load_kg
         k_mesh = K_MESH_N_MM * p.stiffness_scale
         k_hyst = K_HYST_N_MM * p.hysteresis_scale
         k_creep = (K_CREEP_N_MM * p.creep_scale)[None, :, None]  # (1, 2, 1)
-        gravity_n = np.array([0.0, 0.0, -p.load_g / 1000.0 * G_MM_S2 / 1000.0])
+        gravity_n = -load_kg * G_MM_S2 / 1000.0 * np.array([0.0, 0.0, 1.0])  # (1|B, 3)
         for _ in range(n_sub):
             rate = np.clip((goal - s.theta) / p.servo_lag_s, -p.servo_speed_rad_s,
                            p.servo_speed_rad_s)

@@ -132,3 +132,22 @@ def test_train_all_seeds_are_the_shipped_ones():
     for name, seed in SHIPPED_SEEDS.items():
         model = load_model(WEIGHTS_DIR / f"{name}.json")
         assert model.provenance["config"]["seed"] == seed, name
+
+
+def test_shipped_weights_come_from_the_shipped_data_set():
+    from nlsoft_min.cli import SHIPPED_DATA, SHIPPED_SEEDS, WEIGHTS_DIR
+    from nlsoft_min.model import load_model
+    for name in SHIPPED_SEEDS:
+        data_doc = load_model(WEIGHTS_DIR / f"{name}.json").provenance["data"]
+        assert {key: data_doc[key] for key in SHIPPED_DATA} == SHIPPED_DATA, name
+        assert data_doc["command"] == ("nlsoft-min collect --repeats 40 --seed 1 "
+                                       "--max-load-g 150"), name
+
+
+def test_bad_load_masses(tmp_path):
+    for bad in ("-5", "nan", "inf"):
+        assert_clean_error(run("collect", "--max-load-g", bad, "--out", tmp_path / "a.csv"),
+                           "--max-load-g")
+        assert_clean_error(run("train-all", "--max-load-g", bad, "--out-dir", tmp_path),
+                           "--max-load-g")
+    assert not any(tmp_path.iterdir())

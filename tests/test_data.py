@@ -333,3 +333,25 @@ def test_collect_deterministic_per_seed(collected):
     d, _ = collected
     again = data.collect(2, seed=3)
     assert_datasets_close(again, d, dict.fromkeys(FIELDS, 0.0))
+
+
+def test_collect_with_loads_hangs_them_per_repeat(collected):
+    d, _ = collected
+    p = PlantParams()
+    loaded = data.collect(2, seed=3, params=p, max_load_g=150.0)
+    assert p.load_g == 0.0  # the caller's parameters are left alone
+    np.testing.assert_array_equal(loaded.u_rad, d.u_rad)  # same commands, same streams
+    L = excitation.load_schedule(2, 7200, (3, data.LOAD_STREAM), 150.0).reshape(-1)  # [g]
+    # A load applied during [t, t+1) shows from row t+1; 2 s after it went on, the mesh
+    # hangs lower than in the unloaded run, by more the heavier it is (+137 g: -4 mm).
+    on = np.flatnonzero((L[:-240] > 50.0) & (L[240:] == L[:-240])) + 240  # held 2 s
+    dy2 = loaded.position_mm[on, 2] - d.position_mm[on, 2]
+    assert on.size > 500 and np.mean(dy2) < -2.0, (on.size, np.mean(dy2))
+    off = np.flatnonzero(np.convolve(L, np.ones(480), "full")[:L.size] == 0)  # 4 s unloaded
+    assert off.size > 1000
+    # 4 s after a load came off the mesh is back, but for creep (15 s branch) near the rest
+    gap = np.abs(loaded.position_mm[off, 2] - d.position_mm[off, 2])
+    assert np.median(gap) < 0.1 and np.percentile(gap, 90) < 0.6, gap
+    assert not np.array_equal(loaded.sensors, d.sensors)
+    same = data.collect(2, seed=3, max_load_g=0.0)
+    assert_datasets_close(same, d, dict.fromkeys(FIELDS, 0.0))

@@ -128,3 +128,34 @@ def test_bad_limits_raise_input_error():
         ex.sequence(1, 0, P.u_min_rad, P.u_max_rad, np.array([1.0, 0.0]))
     with pytest.raises(InputError, match="repeats"):
         ex.sequence(0, 0, *LIMITS)
+
+
+# ----------------------------------------------------------------------- loads
+def test_load_schedule_segments_levels_and_share():
+    T = 7200
+    L = ex.load_schedule(40, T, (5, 2), 150.0)  # (40, T) [g]
+    assert L.shape == (40, T) and L.min() >= 0.0 and L.max() <= 150.0
+    np.testing.assert_array_equal(L, ex.load_schedule(40, T, (5, 2), 150.0))
+    assert not np.array_equal(L, ex.load_schedule(40, T, (6, 2), 150.0))
+    lo, hi = (round(s / DT_S) for s in ex.LOAD_HOLD_S)
+    loaded = 0
+    for row in L:
+        change = np.flatnonzero(np.diff(row)) + 1  # first sample of each new level
+        bounds = np.concatenate(([0], change, [T]))
+        held = np.diff(bounds)  # every level but the last, cut at T, is held its full time
+        assert np.all(held[:-1] >= lo - 1), held
+        # two neighbours can share a level (both unloaded): spans may add up, never fall short
+        assert held[-1] >= 1 and np.all(held <= T)
+        loaded += np.count_nonzero(row)
+    share = loaded / L.size
+    assert abs(share - (1 - ex.LOAD_OFF_SHARE)) < 0.08, share
+    levels = np.unique(L[L > 0])
+    assert levels.size > 30 and levels.min() < 30.0 and levels.max() > 120.0
+    assert hi * DT_S == ex.LOAD_HOLD_S[1]
+
+
+def test_load_schedule_zero_and_bad_masses():
+    np.testing.assert_array_equal(ex.load_schedule(3, 100, 0, 0.0), np.zeros((3, 100)))
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="max_load_g"):
+            ex.load_schedule(1, 10, 0, bad)

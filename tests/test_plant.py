@@ -448,3 +448,20 @@ def test_speed_1e5_samples():
         plant.step(u)
     elapsed = time.perf_counter() - t0
     assert elapsed < 12.0, f"1e5 samples took {elapsed:.2f} s (limit 12 s)"
+
+
+def test_one_load_per_plant_of_a_batch():
+    """load_g (B,) loads each plant of a batch with its own mass, as B separate plants."""
+    loads_g = np.array([0.0, 60.0, 137.0])
+    batch = SoftActuator(quiet(load_g=loads_g), batch=3)
+    batch.reset()
+    u = np.tile(np.deg2rad([-40.0, -20.0]), (3, 1))
+    for _ in range(samples(1.5)):
+        y_batch = batch.step(u).position_mm
+    for i, load_g in enumerate(loads_g):
+        one = SoftActuator(quiet(load_g=float(load_g)))
+        one.reset()
+        for _ in range(samples(1.5)):
+            y = one.step(u[0]).position_mm
+        np.testing.assert_allclose(y_batch[i], y, rtol=0, atol=1e-9)
+    assert y_batch[2, 2] < y_batch[1, 2] < y_batch[0, 2] - 1.0
