@@ -13,8 +13,9 @@ Two references, because the modes compute two different things:
 ReLU: a central difference across a ReLU kink has an O(1) error (the one-sided slopes
 differ), so the O(eps^2) claims hold only where h is smooth over the stencil. The random
 fc and gru models are therefore made tanh-only for the stencil tests (``smooth=True``);
-for the shipped fc and gru the test first asserts that no ReLU pre-activation changes
-sign over any stencil row, so a failure there says "kink", not "wrong derivative".
+for the shipped fc and gru the test takes the first seeded operating point where no ReLU
+pre-activation changes sign over any stencil row (``smooth_setup``), and fails saying
+"kink", not "wrong derivative", if none of them is smooth.
 """
 
 import numpy as np
@@ -130,10 +131,12 @@ def relu_signs(model, rows):
     return np.concatenate(signs, axis=1) if signs else np.zeros((rows.shape[0], 0), bool)
 
 
-def assert_no_kink(model, X, S, eps):
-    """Every row the stencils evaluate lies on the same side of every ReLU kink as x_j."""
+def kinks_crossed(model, X, S, eps):
+    """[(call j, how many ReLU pre-activations change sign over the rows the stencils
+    evaluate at x_j)] for the calls where any does."""
     h = eps * model.x_scale  # (p,) full stencil steps
     hc = eps * model.x_scale[:m][np.arange(S[0].shape[1]) % m]  # (C,) directional steps
+    out = []
     for j in range(N):
         dirs = S[j] * hc  # (p, C)
         rows = [X[j] + np.diag(h), X[j] - np.diag(h), X[j] + dirs.T, X[j] - dirs.T]
@@ -142,9 +145,22 @@ def assert_no_kink(model, X, S, eps):
                 rows += [X[j] + dirs[:, a] + dirs[:, b], X[j] + dirs[:, a] - dirs[:, b]]
                 rows += [X[j] - dirs[:, a] - dirs[:, b]]
         rows = np.vstack(rows)
-        base = relu_signs(model, X[j])
-        crossed = int(np.sum(relu_signs(model, rows) != base))
-        assert crossed == 0, f"call {j}: {crossed} ReLU pre-activations change sign (eps={eps})"
+        crossed = int(np.sum(relu_signs(model, rows) != relu_signs(model, X[j])))
+        if crossed:
+            out.append((j, crossed))
+    return out
+
+
+def smooth_setup(arch, source, Nc):
+    """setup() at the first operating point (seeds 0, 1, ...) where no stencil row of any
+    eps in STENCIL_BOUNDS crosses a ReLU kink: the O(eps^2) claim holds only there."""
+    for seed in range(SMOOTH_SEEDS):
+        model, U, X, S, rollout = setup(arch, source, Nc, smooth=True, seed=seed)
+        if not any(kinks_crossed(model, X, S, eps) for eps, _ in STENCIL_BOUNDS):
+            return model, U, X, S, rollout
+    crossed = [kinks_crossed(model, X, S, eps) for eps, _ in STENCIL_BOUNDS]
+    pytest.fail(f"{arch}-{source}: every one of {SMOOTH_SEEDS} operating points has a stencil "
+                f"row across a ReLU kink; the last: (call, sign changes) {crossed}")
 
 
 # ---------------------------------------------------------------- chain: the full rollout
@@ -178,17 +194,17 @@ def test_backprop_is_the_no_chain_derivative(arch, source, Nc):
 
 # ---------------------------------------------------------------- stencils: O(eps^2)
 STENCIL_BOUNDS = ((1e-2, 1e-3), (1e-3, 1e-5))  # (eps, bound on rel) for D and for d2
+SMOOTH_SEEDS = 10  # operating points smooth_setup may try
 
 
 @pytest.mark.parametrize("arch,source", MODELS, ids=IDS)
 @pytest.mark.parametrize("Nc", [1, 2])
 @pytest.mark.parametrize("mode", ["stencil", "stencil-shared"])
 def test_stencil_first_and_second_derivatives(arch, source, Nc, mode):
-    model, U, X, S, _ = setup(arch, source, Nc, smooth=True)
+    model, U, X, S, _ = smooth_setup(arch, source, Nc)
     D_ref = fd_no_chain(model, X, S)
     d2_ref = fd_second(model, X, S)
     for eps, bound in STENCIL_BOUNDS:
-        assert_no_kink(model, X, S, eps)
         D, d2 = horizon_derivatives(model, X, Nc, mode, eps)
         assert D.shape == (N * n, Nc * m) and d2.shape == (N * n, (Nc * m) ** 2)
         err_D, err_d2 = rel(D, D_ref), rel(d2, d2_ref)
