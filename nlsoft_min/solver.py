@@ -10,8 +10,9 @@ Eq. (cost2) can make it so, and a flat model makes it singular):
   succeeds;
 - a line search over the step sizes ALPHAS plus two strongly damped steps
   (TRUST_DAMPING, for a step that lands many box-widths away), all candidates evaluated
-  in one batched prediction, keeping the current U when no candidate lowers J, so J
-  never increases;
+  in one batched prediction, keeping the current U when no candidate lowers J beyond
+  round-off, so J never increases, and taking part of the step when the gain is barely
+  beyond it (STEP_BLEND);
 - projection of every candidate onto the servo limits, strictly inside the barrier.
 The small dense solve is written out (no linalg.solve) so that MicroPython can mirror it.
 """
@@ -27,6 +28,9 @@ ALPHAS = (1.0, 0.5, 0.25)  # line-search step sizes, evaluated together
 # the float64 PC (golden.float32_step_deviation).
 TIE_TOL = 1e-4
 TRUST_DAMPING = (2.0, 1e2)  # extra damped candidates, in units of gershgorin(H)
+# A gain of tie .. (1 + STEP_BLEND) tie takes that share of the step: with an
+# all-or-nothing choice, float32 flipped whole steps of up to 1.7e-2 rad (golden episodes).
+STEP_BLEND = 1.0
 
 
 def cholesky_solve(A, g):
@@ -94,7 +98,10 @@ def newton_iteration(U, J, g, H, evaluate, lo, hi):
     every scaled copy worse), the strongly damped steps -(H + mu I)^-1 g for mu in
     TRUST_DAMPING (times gershgorin(H)), which turn towards the steepest descent and
     shrink. ``evaluate(candidates (B, C)) -> (J (B,), aux)`` costs them in one batch.
-    Returns (U_new, J_new, index of the accepted candidate or -1 if U was kept, aux).
+    A gain J - J_min within 2 ties of round-off moves only part of the way, in proportion
+    (STEP_BLEND): the step then grows continuously from zero with the gain, where a
+    threshold would jump by a whole step when round-off crosses it (float32 on a board).
+    Returns (U_new, J_new, index in aux of the accepted candidate or -1 if U was kept, aux).
     """
     step = newton_direction(H, g)
     if step is None:
@@ -117,7 +124,17 @@ def newton_iteration(U, J, g, H, evaluate, lo, hi):
     tie = TIE_TOL * (abs(J) + 1.0)
     if not J_min < J - tie:  # no gain beyond round-off: keep U (so J never increases)
         return U, J, -1, aux
+    best = 0
     for i in range(len(steps)):  # the longest step that ties with the best
         if costs[i] <= J_min + tie:
-            return candidates[i], float(costs[i]), i, aux
+            best = i
+            break
+    theta = (J - J_min - tie) / (STEP_BLEND * tie)  # > 0: the gain beyond the tie
+    if theta >= 1.0:
+        return candidates[best], float(costs[best]), best, aux
+    blend = np.zeros((1, C), dtype=U.dtype)  # (1, C) inside the box: between U and a candidate
+    blend[0] = U + theta * (candidates[best] - U)
+    cost, aux = evaluate(blend)
+    if cost[0] < J:
+        return blend[0], float(cost[0]), 0, aux
     return U, J, -1, aux

@@ -5,6 +5,8 @@ import pytest
 
 from nlsoft_min.solver import (
     ALPHAS,
+    STEP_BLEND,
+    TIE_TOL,
     TRUST_DAMPING,
     cholesky_solve,
     newton_direction,
@@ -171,3 +173,40 @@ def test_project_clips_into_the_box():
     lo, hi = np.array([-1.0, 0.0]), np.array([1.0, 2.0])
     U = np.array([[-5.0, 1.0], [0.5, 9.0]])
     assert np.array_equal(project(U, lo, hi), [[-1.0, 1.0], [0.5, 2.0]])
+
+
+def test_the_step_grows_continuously_with_the_gain_beyond_a_tie():
+    """Gain G of the full step: kept U up to a tie, the whole step from (1 + STEP_BLEND)
+    ties on, and in between the share (G - tie) / (STEP_BLEND tie) of it, never raising J.
+    A threshold instead would jump by the whole step when round-off crosses it."""
+    J, g, H = 100.0, np.array([-33.0, 18.0]), 2000.0 * np.eye(2)
+    U0, lo, hi = np.zeros(2), -np.ones(2), np.ones(2)
+    full = -g / 2000.0  # (C,) the Newton step
+    tie = TIE_TOL * (abs(J) + 1.0)
+
+    def run(G, blend_gain=True):
+        def evaluate(cand):  # J falls linearly along the full step, by G at its end
+            share = (cand @ full) / (full @ full)  # (B,)
+            if len(cand) > 1:  # the line search: only the full step gains
+                return np.where(np.arange(len(cand)) == 0, J - G, J), None
+            return (J - G * share if blend_gain else J + 1.0 + 0.0 * share), None
+        return newton_iteration(U0, J, g, H, evaluate, lo, hi)
+
+    gains = np.linspace(0.0, (2.0 + STEP_BLEND) * tie, 301)
+    moves = []
+    for G in gains:
+        U, J_new, best, _ = run(G)
+        assert J_new <= J
+        share = float(U @ full / (full @ full))
+        if G <= tie:
+            assert best == -1 and np.array_equal(U, U0)
+        elif G >= (1.0 + STEP_BLEND) * tie:
+            assert best == 0 and np.allclose(U, full, rtol=0, atol=1e-15)
+        else:
+            assert abs(share - (G - tie) / (STEP_BLEND * tie)) <= 1e-9
+            assert abs(J_new - (J - G * share)) <= 1e-12
+        moves.append(share)
+    jumps = np.abs(np.diff(moves))
+    assert jumps.max() <= 1.01 * (gains[1] - gains[0]) / (STEP_BLEND * tie)  # no jump
+    U, J_new, best, _ = run(1.5 * tie, blend_gain=False)  # a partial step that would not gain
+    assert best == -1 and np.array_equal(U, U0) and J_new == J
