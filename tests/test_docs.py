@@ -1,10 +1,12 @@
-"""The docs stay true: the walk-through prints what docs/walkthrough.md shows, and every
+"""The docs stay true: the walk-through prints what docs/walkthrough.md shows, every
 ``nlsoft-min`` command line in the README's and docs' code blocks parses with today's
-command line (the long ones, train-all or table, are run by hand: their figures in docs/
-name the command and its time)."""
+command line, and every short one that needs no board runs: exit status 0, and each file it
+names written (JSON that parses), in a scratch copy of the repository. The long ones
+(train, train-all, table, bench, golden verify, ...) are LONG_COMMANDS, with their measured
+times, in benchmarks/docs_commands.py, which runs them; those talking to a board
+(``--port`` without ``--dry-run``) are run by hand on the rig."""
 
-import re
-import shlex
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -14,54 +16,28 @@ import pytest
 from nlsoft_min.cli import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
-DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md",
-                                                ROOT / "micropython" / "README.md"]
-PLACEHOLDERS = {"R": "2", "S": "0", "W": "weights/gru.json", "FILE": "x.csv", "Y0": "1",
-                "Y1": "2", "Y2": "3", "PORT": "/dev/ttyUSB0", "N": "3", "NAME": "gru"}
-
-
-def fenced_blocks(text, language=None):
-    """The contents of ``` blocks (of one language, if given)."""
-    blocks, current, lang = [], None, None
-    for line in text.splitlines():
-        if line.startswith("```"):
-            if current is None:
-                current, lang = [], line[3:].strip()
-            else:
-                if language is None or lang == language:
-                    blocks.append(current)
-                current = None
-        elif current is not None:
-            current.append(line)
-    return blocks
+# The command discovery lives in the benchmark that runs the long commands; neither folder
+# is a package, so its file is loaded by path: one copy of the code, sys.path untouched.
+_SPEC = importlib.util.spec_from_file_location("docs_commands",
+                                               ROOT / "benchmarks" / "docs_commands.py")
+docs_commands = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(docs_commands)
+RUN_TIMEOUT_S = 60  # the cap the LONG_COMMANDS times were measured with
+SHORT = [(c, files) for c, files, kind in docs_commands.unique_commands() if kind == "short"]
 
 
 def test_the_walkthrough_prints_what_the_page_shows():
     done = subprocess.run([sys.executable, "docs/walkthrough.py"], cwd=ROOT,
                           capture_output=True, text=True, check=True)
-    shown = [line for block in fenced_blocks((ROOT / "docs" / "walkthrough.md").read_text(),
-                                             "text") for line in block]
+    shown = [line for block in docs_commands.fenced_blocks(
+        (ROOT / "docs" / "walkthrough.md").read_text(), "text") for line in block]
     assert done.stdout.splitlines() == shown
 
 
-def documented_commands():
-    """(file, command) for every nlsoft-min line of a code block or inline code span."""
-    out = []
-    for path in DOCS:
-        text = path.read_text()
-        lines = [line for block in fenced_blocks(text) for line in block]
-        lines += re.findall(r"`(nlsoft-min [^`]+)`", text)
-        for line in lines:
-            line = line.strip().removeprefix("$ ").split("#")[0].strip()
-            if line.startswith("nlsoft-min ") and "..." not in line and "(" not in line:
-                out.append((path.name, line))
-    return sorted(set(out))
-
-
-@pytest.mark.parametrize("where, command", documented_commands())
+@pytest.mark.parametrize("where, command",
+                         sorted({(w, c) for w, c, _ in docs_commands.documented_commands()}))
 def test_every_documented_command_parses(where, command):
-    words = [PLACEHOLDERS.get(w, w) for w in shlex.split(command)[1:]]
-    words = [re.sub(r"^\[|\]$", "", w) for w in words if w not in ("[", "]")]
+    words = docs_commands.command_words(command)
     parser = build_parser()
     if len(words) == 1:  # a mention of the command in prose: it must exist
         commands = next(a for a in parser._actions if a.dest == "command").choices
@@ -71,3 +47,28 @@ def test_every_documented_command_parses(where, command):
         parser.parse_args(words)
     except SystemExit as e:
         pytest.fail(f"{where}: `{command}` does not parse (exit {e.code})")
+
+
+def test_long_commands_are_documented():
+    documented = {c for c, _, _ in docs_commands.unique_commands()}
+    assert set(docs_commands.LONG_COMMANDS) <= documented, "stale LONG_COMMANDS entries"
+
+
+@pytest.fixture(scope="module")
+def input_log(tmp_path_factory):
+    log = tmp_path_factory.mktemp("input") / "log.csv"
+    docs_commands.make_log(log)
+    return log
+
+
+@pytest.mark.parametrize("command, files", SHORT, ids=[c for c, _ in SHORT])
+def test_every_short_documented_command_runs(command, files, input_log, tmp_path):
+    docs_commands.make_scratch(tmp_path, input_log)
+    where = ", ".join(files)
+    try:
+        done, _, problems = docs_commands.run(command, tmp_path, timeout=RUN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{where}: `{command}` ran over {RUN_TIMEOUT_S} s: add it to LONG_COMMANDS")
+    last = (done.stderr.strip().splitlines() or [""])[-1]
+    assert done.returncode == 0, f"{where}: `{command}` exit {done.returncode}: {last}"
+    assert not problems, f"{where}: `{command}`: {'; '.join(problems)}"
