@@ -58,8 +58,11 @@ REQUEST_TRIES = 30  # sends of a control frame before the board counts as gone
 REOPEN_S = 0.1  # [s] between attempts to reopen a port that failed
 READY_S = 30.0  # [s] for the simulated device to start (imports numpy, loads nothing yet)
 LOG_IDLE_S = 2.0  # [s] of silence after START that end a recording
-# The simulated device: micropython/main.py's HIL mode on the pty named by argv[1].
-DEVICE_CODE = ("import sys, config, main, rig; "
+# The simulated device: micropython/main.py's HIL mode on the pty named by argv[1]. Ctrl-C
+# (SIGINT) is its safe stop, so it is made to raise KeyboardInterrupt even when started
+# from a background job, whose shell hands SIGINT down ignored.
+DEVICE_CODE = ("import signal, sys, config, main, rig; "
+               "signal.signal(signal.SIGINT, signal.default_int_handler); "
                "main.hil(config, rig.host_hardware(config, sys.argv[1]))")
 
 

@@ -467,10 +467,34 @@ def test_stalls_and_a_pulled_cable_recover():
     assert 25 <= (~fresh[200:260]).sum() <= 50 and fresh[260:340].mean() > 0.9
     # the cable: the board's torque-off and STOP were lost with it; the host reopened
     assert relay.counts["to_host"]["cut"] >= 2 and relay.counts["to_device"]["cut"] >= 60
-    torque_off = [p for t, _, p in relay.sent["to_host"] if t == link.TORQUE and p == b"\x00"]
-    assert len(torque_off) == 4  # host stall, cable, the final STOP, the final Ctrl-C
+    torque_off = [(i, seq) for i, (t, seq, p) in enumerate(relay.sent["to_host"])
+                  if t == link.TORQUE and p == b"\x00"]
+    # host stall, cable, the final STOP, the final Ctrl-C
+    assert len(torque_off) == 4, (torque_off, len(relay.sent["to_host"]), snap, ln,
+                                  result["stopped"], err[-300:])
     assert snap[460]["torque_off"] == 1 and ln["reopens"] >= 1
     assert ln["restarts"] == 2 and fresh[480:].mean() > 0.9 and result["stopped"]
+
+
+
+def test_the_simulated_device_stops_on_ctrl_c_even_if_started_with_sigint_ignored():
+    """A background job's shell starts it with SIGINT ignored (as CI's did): Ctrl-C must
+    still be its safe stop (its STOP line), not the kill after 10 s."""
+    bridge = hil.PtyBridge()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited by the child
+    try:
+        device = hil.SimulatedDevice(bridge.device_name)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    try:
+        device.start()
+        t0 = time.monotonic()
+        out, err = device.stop()
+        stopped_s = time.monotonic() - t0
+    finally:
+        bridge.close()
+    assert device.proc.returncode != -signal.SIGKILL and stopped_s < 5.0, (stopped_s, err)
+    assert "STOP" in out, out
 
 
 STREAM_CODE = """
