@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from dataclasses import replace
@@ -24,6 +23,7 @@ from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
 from nlsoft_min.files import atomic_open
 from nlsoft_min.model import ARCHITECTURES, FLASH_LIMIT_BYTES, describe, load_model, save_model
+from nlsoft_min.plant import check_mass
 from nlsoft_min.train import TrainConfig, evaluate, train
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"  # the shipped weights
@@ -77,17 +77,12 @@ def _positive(name, value):
         raise InputError(f"{name} {value}: must be at least 1")
 
 
-def _mass(name, value_g):
-    if not (math.isfinite(value_g) and value_g >= 0):
-        raise InputError(f"{name} {value_g}: must be a finite mass >= 0 [g]")
-
-
 # ------------------------------------------------------------------------ commands
 def cmd_collect(args) -> int:
     _positive("--repeats", args.repeats)
     _check_out(args.out, (".csv", ".npz"))
     t0 = time.time()
-    _mass("--max-load-g", args.max_load_g)
+    check_mass("--max-load-g", args.max_load_g)
     dataset = data.collect(args.repeats, args.seed, log=_log, max_load_g=args.max_load_g)
     data.save(dataset, args.out)
     _log(f"collect: wrote {len(dataset)} samples ({len(dataset) * data.DT_S / 60:.1f} min "
@@ -144,7 +139,7 @@ def cmd_train_all(args) -> int:
     for name in names:
         if name not in ARCHITECTURES:
             raise InputError(f"--models {name!r}: choose from {', '.join(ARCHITECTURES)}")
-    _mass("--max-load-g", args.max_load_g)
+    check_mass("--max-load-g", args.max_load_g)
     dataset = data.collect(args.repeats, args.data_seed, log=_log, max_load_g=args.max_load_g)
     provenance = {"data": {"source": "twin", "repeats": args.repeats, "seed": args.data_seed,
                            "max_load_g": args.max_load_g, "samples": len(dataset),

@@ -29,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from nlsoft_min.errors import InputError
+from nlsoft_min.plant import check_mass
 
 DT_S = 1 / 120  # [s] the paper's sampling period (120 Hz); data.collect passes plant.DT_S
 
@@ -234,8 +235,7 @@ def load_schedule(repeats: int, T: int, seed, max_load_g: float, dt_s: float = D
     LOAD_OFF_SHARE, otherwise uniform(0, max_load_g) grams; ``max_load_g`` = 0 gives all
     zeros. Drawn from ``np.random.default_rng(seed)``, independent of the commands.
     """
-    if not (np.isfinite(max_load_g) and max_load_g >= 0):
-        raise InputError(f"max_load_g = {max_load_g!r}: must be a finite mass >= 0 [g]")
+    check_mass("max_load_g", max_load_g)
     rng = np.random.default_rng(seed)
     loads_g = np.zeros((int(repeats), int(T)))  # (R, T)
     for r in range(int(repeats)):

@@ -17,7 +17,7 @@ import numpy as np
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES, horizon_derivatives, stencil_jacobians
 from nlsoft_min.errors import InputError
-from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
+from nlsoft_min.plant import DT_S, PlantParams, SoftActuator, check_mass
 from nlsoft_min.predictor import control_selections, predict_horizon
 from nlsoft_min.trajectories import PATHS, RAMP_S, make
 
@@ -208,8 +208,7 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
     twin. A deviation is the mean |y2 - y2 undisturbed| [mm] over a window;
     rejection_ratio = closed-loop / open-loop deviation over the load window.
     """
-    if not (np.isfinite(load_g) and load_g >= 0):
-        raise InputError(f"load_g {load_g!r}: must be a finite mass >= 0 [g]")
+    check_mass("load_g", load_g)
     config = config if config is not None else ControllerConfig()
     events = [(LOAD_WINDOW_S[0], "load_g", load_g), (LOAD_WINDOW_S[1], "load_g", 0.0),
               (EM_WINDOW_S[0], "em_disturbance", EM_AMPLITUDE),

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nlsoft_min.errors import InputError
+
 DT_S = 1.0 / 120.0  # sampling period of the rig [s] (paper: 8.33 ms)
 M_SERVOS = 2  # m, number of servos / tendons
 N_AXES = 3  # n, end-effector coordinates y0, y1, y2
@@ -77,6 +79,12 @@ CALIBRATION_POSES_DEG = (
     (-25.0, -25.0), (50.0, -25.0), (-25.0, 50.0), (-70.0, -50.0),
 )
 CALIBRATION_HOLD_S = 0.4
+
+
+def check_mass(name: str, value_g) -> None:
+    """InputError naming ``name`` unless ``value_g`` is a finite mass >= 0 [g] (a load)."""
+    if not (np.isfinite(value_g) and value_g >= 0):
+        raise InputError(f"{name} {value_g!r}: must be a finite mass >= 0 [g]")
 
 
 @dataclass
