@@ -524,8 +524,8 @@ def hil(cfg, hw, max_s=None):
         return None
     device = HilDevice(cfg, hw)
     hw.watchdog.start(cfg.WATCHDOG_MS)
-    hw.emit("HIL,ready")
-    try:
+    try:  # from "ready" on: the host may interrupt us while print() is still returning
+        hw.emit("HIL,ready")
         device.serve(max_s)
     except BaseException as e:  # Ctrl-C too: the host's twin must learn that we stopped
         safe_stop(hw, device.k, f"exception: {e!r}")

@@ -286,6 +286,34 @@ print(json.dumps({"calls": machine.CALLS, "sensors": hw.sensors is None,
                    "sensors": True, "link": True, "reset": True}
 
 
+def test_ctrl_c_as_the_ready_line_returns_is_a_safe_stop(board):  # noqa: F811
+    """The host interrupts as soon as it reads "HIL,ready", which can be before print()
+    has returned on the board: that Ctrl-C too must end in torque off and STOP."""
+    out = board(HOST_PORT + f"""
+import json, fakes, main, rig
+from nlsoft import link
+rec = fakes.Recorder()
+def emit(line):
+    rec.emit(line)
+    if line == "HIL,ready":
+        raise KeyboardInterrupt
+port = HostPort()
+board_link = link.Link(port)
+hw = rig.Hardware(None, rig.LinkServos(board_link), fakes.FakeClock({START_US}),
+                  fakes.FakeWatchdog(rec), rig.Storage(""), emit, link=board_link)
+try:
+    main.hil(fakes.settings(), hw, max_s=1)
+    raised = False
+except KeyboardInterrupt:
+    raised = True
+print(json.dumps({{"raised": raised, "lines": rec.lines,
+                  "frames": [[t, list(p)] for t, s, p in link.Decoder().feed(port.outbox)]}}))
+""", board_files())
+    assert out["raised"] and out["lines"] == ["HIL,ready", "STOP,0,exception: KeyboardInterrupt()"]
+    assert out["frames"] == [[link.TORQUE, [0]],
+                             [link.STOP, list(link.pack_text("exception: KeyboardInterrupt()"))]]
+
+
 # ------------------------------------------------------------------------ through the pty
 def test_hil_on_the_simulated_device_equals_in_process_control(tmp_path, capsys):
     js, csv = tmp_path / "hil.json", tmp_path / "hil.csv"
