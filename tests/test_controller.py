@@ -99,6 +99,30 @@ def test_degenerate_problems_stay_finite_and_in_limits(name, make, overrides, mo
     run(make(), config, 20)
 
 
+BAD_WEIGHTS = [  # Q or Lambda of Eq. (cost) that ControllerConfig refuses, with one line
+    {"Q": (1.0, np.nan, 1.0)}, {"Q": (1.0, 1.0)}, {"Q": (-1.0, 1.0, 1.0)}, {"Q": "abc"},
+    {"Q": ((1.0, 2.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))}, {"Q": 5.0}, {"Q": None},
+    {"Lam": (1.0, np.inf)}, {"Lam": ((1.0, 0.0), (0.0, -1.0))}, {"Lam": (1.0, 1.0, 1.0)},
+]
+
+
+@pytest.mark.parametrize("bad", BAD_WEIGHTS, ids=[repr(b) for b in BAD_WEIGHTS])
+def test_bad_output_or_rate_weights_are_refused_with_one_line(bad):
+    (name, value), = bad.items()
+    with pytest.raises(InputError) as e:
+        ControllerConfig(**bad)
+    assert str(e.value).startswith(f"{name} = {value!r}: need ") and "\n" not in str(e.value)
+
+
+def test_full_and_diagonal_weights_give_the_same_cost_terms():
+    diagonal = Controller(GRU, ControllerConfig(Q=(0.5, 1.0, 2.0), Lam=(10.0, 20.0)))
+    full = Controller(GRU, ControllerConfig(Q=np.diag([0.5, 1.0, 2.0]),
+                                            Lam=((10.0, 0.0), (0.0, 20.0))))
+    assert np.array_equal(diagonal.terms.Qbig, full.terms.Qbig)
+    assert np.array_equal(diagonal.terms.Lbig, full.terms.Lbig)
+    assert diagonal.terms.Qbig[0, 0] == 0.5 and diagonal.terms.Lbig[1, 1] == 20.0
+
+
 def test_reset_refuses_non_finite_start():
     ctl = Controller(GRU)
     with pytest.raises(InputError):

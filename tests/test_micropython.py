@@ -16,6 +16,7 @@ import pytest
 
 from nlsoft_min import mpvm
 from nlsoft_min.controller import Controller, ControllerConfig
+from nlsoft_min.errors import InputError
 from nlsoft_min.model import load_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -160,6 +161,37 @@ except InputError as e:
     print(json.dumps(str(e)))
 ''')
     assert missing.startswith("weights/none.json: cannot read weights file")
+
+
+CONFIG_WEIGHTS = [  # Q and Lambda settings, good and bad, as MicroPython's json reads them
+    {"Q": [1.0, 1.0, 1.0]}, {"Q": [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]]},
+    {"Q": [1.0, -1.0, 1.0]}, {"Q": [1.0, 1.0]}, {"Q": "abc"}, {"Q": None},
+    {"Q": [[1.0, 2.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, {"Lam": [1.0, 1.0, 1.0]},
+]  # and Lambda = (1, inf), which JSON cannot carry
+
+
+def test_controller_settings_are_checked_the_same_way_under_micropython():
+    out = run_mp(f"""
+import json
+from nlsoft.controller import ControllerConfig
+from nlsoft.errors import InputError
+said = []
+for settings in json.loads({json.dumps(json.dumps(CONFIG_WEIGHTS))}) + [{{"Lam": [1.0, 1e400]}}]:
+    try:
+        ControllerConfig(**settings)
+        said.append("ok")
+    except InputError as e:
+        said.append(str(e))
+print(json.dumps(said))
+""")
+    expected = []
+    for settings in json.loads(json.dumps(CONFIG_WEIGHTS)) + [{"Lam": [1.0, 1e400]}]:
+        try:
+            ControllerConfig(**settings)
+            expected.append("ok")
+        except InputError as e:
+            expected.append(str(e))
+    assert out == expected and expected[:2] == ["ok", "ok"] and "ok" not in expected[2:]
 
 
 FAULT_FEED = [  # (sensors, reference rows): what a broken rig or link can deliver

@@ -90,6 +90,10 @@ class ControllerConfig:
         hi = np.array(self.u_max_rad, dtype=FLOAT)  # MP: ulab's dtype codes
         if lo.shape != (M_INPUTS,) or hi.shape != (M_INPUTS,) or np.any(lo >= hi):
             raise InputError(f"servo limits must be {M_INPUTS} pairs with u_min < u_max")
+        for name, value, size in (("Q", self.Q, N_OUTPUTS), ("Lam", self.Lam, M_INPUTS)):
+            if not _is_weight_matrix(value, size):
+                raise InputError(f"{name} = {value!r}: need {size} finite weights >= 0, or a "
+                                 f"symmetric ({size}, {size}) matrix of them")
         if self.r_rad is None:
             self.r_rad = tuple(hi - lo)
         if self.b_rad is None:
@@ -224,3 +228,25 @@ def _as_array(value, dtype):
         return np.array(value, dtype=dtype)
     except (TypeError, ValueError, OverflowError):
         return None
+
+
+def _is_weight_matrix(value, size) -> bool:
+    """Q or Lambda of Eq. (cost): ``size`` diagonal weights, or a (size, size) symmetric
+    matrix, all finite, with a diagonal >= 0 (a negative weight would reward an error)."""
+    try:
+        if len(value) != size:
+            return False
+        diagonal = [float(v) for v in value]
+        return all(math.isfinite(w) and w >= 0.0 for w in diagonal)
+    except TypeError:  # rows, not numbers: a full matrix (or not numbers at all)
+        pass
+    except ValueError:
+        return False
+    try:
+        W = [[float(v) for v in row] for row in value]  # (size, size)
+    except (TypeError, ValueError):
+        return False
+    if any(len(row) != size for row in W):
+        return False
+    return all(math.isfinite(W[i][j]) and W[i][j] == W[j][i] and (i != j or W[i][i] >= 0.0)
+               for i in range(size) for j in range(size))
