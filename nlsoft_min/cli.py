@@ -22,7 +22,15 @@ from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
 from nlsoft_min.files import atomic_open
-from nlsoft_min.model import ARCHITECTURES, FLASH_LIMIT_BYTES, describe, load_model, save_model
+from nlsoft_min.model import (
+    ARCHITECTURES,
+    FLASH_LIMIT_BYTES,
+    M_INPUTS,
+    N_OUTPUTS,
+    describe,
+    load_model,
+    save_model,
+)
 from nlsoft_min.plant import check_mass
 from nlsoft_min.train import TrainConfig, evaluate, train
 
@@ -256,8 +264,26 @@ def _shipped(name) -> Path:
     return p
 
 
-def _config(args) -> ControllerConfig:
-    return ControllerConfig(N=args.horizon, mode=args.mode)
+def _config(args, Q=ControllerConfig.Q, Lam=ControllerConfig.Lam) -> ControllerConfig:
+    """The controller's settings from --horizon, --mode, --Q and --Lam (defaults ``Q``,
+    ``Lam``)."""
+    return ControllerConfig(N=args.horizon, mode=args.mode,
+                            Q=_weights("--Q", args.Q, N_OUTPUTS, Q),
+                            Lam=_weights("--Lam", args.Lam, M_INPUTS, Lam))
+
+
+def _csv(values) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
+def _weights(option, text, size, default):
+    """Diagonal weights from ``option``'s comma-separated text, else ``default``."""
+    if text is None:
+        return default
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"{option} {text!r}: need {size} numbers separated by commas") from None
 
 
 def table_markdown(doc) -> str:
@@ -328,7 +354,8 @@ def cmd_robust(args) -> int:
 
 def cmd_disturb(args) -> int:
     model = load_model(args.weights)
-    doc = experiments.disturb(model, args.seed, _config(args), args.load_g)
+    config = _config(args, experiments.DISTURB_Q, experiments.DISTURB_LAM)
+    doc = experiments.disturb(model, args.seed, config, args.load_g)
     if args.plot:
         from nlsoft_min import figures
         figures.disturbance(doc, args.plot)
@@ -338,6 +365,13 @@ def cmd_disturb(args) -> int:
           f"y2 deviation {d['closed']:.3f} mm closed loop, {d['open']:.3f} mm open loop, "
           f"rejection_ratio {_ratio(doc['rejection_ratio'])}; u0 changed by "
           f"{doc['u0_change_rad']:+.3f} rad")
+    c = doc["y2_change_mm"]
+    print(f"  y2 changed by {c['closed']:+.3f} mm closed loop ({c['open']:+.3f} open loop), "
+          f"its estimate by {c['estimate']:+.3f} mm; without the disturbances the point "
+          f"is held to {doc['undisturbed_rmse_mm']:.3f} mm RMSE")
+    w = doc["y2_ripple_mm"]
+    print(f"  ripple of y2 while loaded {w['closed']:.3f} mm closed loop, {w['open']:.3f} open "
+          f"loop, {w['undisturbed']:.3f} undisturbed")
     print(f"EM interference over {doc['em_window_s'][0]:g}-{doc['em_window_s'][1]:g} s: y2 "
           f"deviation {e['closed']:.3f} mm closed loop, {e['open']:.3f} mm open loop; mean "
           f"sensor change {doc['sensor_change']['em']:.3f}")
@@ -545,6 +579,10 @@ def build_parser() -> argparse.ArgumentParser:
     def controller_options(q):
         q.add_argument("--horizon", type=int, default=ControllerConfig.N, help="N")
         q.add_argument("--mode", default=ControllerConfig.mode, help="derivative mode")
+        q.add_argument("--Q", metavar="Q0,Q1,Q2", help="output weights [1/mm^2] (default: "
+                       f"{_csv(ControllerConfig.Q)}; disturb: {_csv(experiments.DISTURB_Q)})")
+        q.add_argument("--Lam", metavar="L0,L1", help="input-rate weights [1/rad^2] (default: "
+                       f"{_csv(ControllerConfig.Lam)}; disturb: {_csv(experiments.DISTURB_LAM)})")
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--json")
 

@@ -44,6 +44,18 @@ LOAD_G = 137.0  # the paper's 100 g of magnets on a 37 g crane
 LOAD_WINDOW_S = (4.0, 8.0)  # [s] load on .. off
 EM_WINDOW_S = (10.0, 12.0)  # [s] interference on .. off
 EM_AMPLITUDE = 0.05  # PlantParams.em_disturbance during the EM window (fraction of full scale)
+# Output weights Q of the disturbance experiment [1/mm^2]: the authors' FC script's
+# Q = diag(1e-3, 1e3, 1e3) per m^2 against Lambda = I (FACTS.md), y0 all but free. The
+# load pushes y0 up and y2 down, where either servo moves them together: with Q = I the
+# best constant command on the twin leaves 0.79 of the y2 drop
+# (benchmarks/disturb_bound.py), so Q = I cannot reach rejection_ratio 0.5.
+DISTURB_Q = (1e-6, 1.0, 1.0)
+# Input-rate weights Lambda of the disturbance experiment [1/rad^2]: twice the tracking
+# default. The load lowers the mesh's resonance, and with 1000 the loaded loop rings (the
+# GRU's y2 ripple 0.6-0.9 mm against 0.1 unloaded); 2000 is the lightest of 1000, 2000,
+# 4000, 8000 that takes it to 0.16 mm (docs/results.md, "Disturbance").
+DISTURB_LAM = (2000.0, 2000.0)
+RIPPLE_SAMPLES = 15  # [samples] 125 ms: the moving mean the load window's ripple is taken about
 
 
 def plant_params(overrides) -> PlantParams:
@@ -206,10 +218,11 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
     controller with the load hung on over LOAD_WINDOW_S and the EM interference over
     EM_WINDOW_S; and the undisturbed run's commands replayed open loop on the disturbed
     twin. A deviation is the mean |y2 - y2 undisturbed| [mm] over a window;
-    rejection_ratio = closed-loop / open-loop deviation over the load window.
+    rejection_ratio = closed-loop / open-loop deviation over the load window. The
+    default config is ControllerConfig(Q=DISTURB_Q, Lam=DISTURB_LAM).
     """
     check_mass("load_g", load_g)
-    config = config if config is not None else ControllerConfig()
+    config = config if config is not None else ControllerConfig(Q=DISTURB_Q, Lam=DISTURB_LAM)
     events = [(LOAD_WINDOW_S[0], "load_g", load_g), (LOAD_WINDOW_S[1], "load_g", 0.0),
               (EM_WINDOW_S[0], "em_disturbance", EM_AMPLITUDE),
               (EM_WINDOW_S[1], "em_disturbance", 0.0)]
@@ -224,14 +237,31 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
         w = _window(run, window_s)
         return float(np.mean(np.abs(run["position_mm"][w, 2] - base["position_mm"][w, 2])))
 
+    def change(run, key):  # signed mean change of y2 (or its estimate) over the load
+        return float(np.mean(run[key][load, 2] - base[key][load, 2]))
+
+    def ripple(run):  # std of y2 about its RIPPLE_SAMPLES moving mean over the load [mm]
+        y2 = run["position_mm"][load, 2]
+        mean = np.convolve(y2, np.full(RIPPLE_SAMPLES, 1.0 / RIPPLE_SAMPLES), "valid")
+        return float(np.std(y2[RIPPLE_SAMPLES // 2:][:len(mean)] - mean))
+
     load, em = _window(base, LOAD_WINDOW_S), _window(base, EM_WINDOW_S)
     closed_mm, open_mm = deviation(closed, LOAD_WINDOW_S), deviation(open_, LOAD_WINDOW_S)
     return {
         "path": DISTURB_PATH, "load_g": load_g, "seed": seed,
+        "Q": np.asarray(config.Q, dtype=float).tolist(),
+        "Lam": np.asarray(config.Lam, dtype=float).tolist(),
         "load_window_s": list(LOAD_WINDOW_S), "em_window_s": list(EM_WINDOW_S),
         "em_amplitude": EM_AMPLITUDE,
         "y2_deviation_mm": {"closed": closed_mm, "open": open_mm},
         "rejection_ratio": closed_mm / open_mm if open_mm > 0 else None,  # None: no load
+        # what the closed loop's estimate made of the load: y_hat2 against y2
+        "y2_change_mm": {"closed": change(closed, "position_mm"),
+                         "open": change(open_, "position_mm"),
+                         "estimate": change(closed, "y_hat_mm")},
+        "undisturbed_rmse_mm": rmse_mm(base),  # how well the point is held without them
+        "y2_ripple_mm": {"closed": ripple(closed), "open": ripple(open_),
+                         "undisturbed": ripple(base)},
         "y2_deviation_em_mm": {"closed": deviation(closed, EM_WINDOW_S),
                                "open": deviation(open_, EM_WINDOW_S)},
         "u0_change_rad": float(np.mean(closed["u_rad"][load, 0] - base["u_rad"][load, 0])),

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from nlsoft_min import load_model
+from nlsoft_min import experiments, load_model
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import plant_params, rmse_mm, run_path, track
@@ -143,6 +143,25 @@ def test_disturb_compares_closed_and_open_loop():
         disturb(model, load_g=-5.0)
 
 
+def test_the_disturbance_settings_reject_the_load_without_chatter():
+    """Q = DISTURB_Q (y0 all but free, as the authors' FC script) and Lambda = DISTURB_LAM:
+    FC's and the GRU's closed loops keep y2 within half its open-loop drop, and the GRU's
+    y2 ripples while loaded less than twice as much as unloaded. With the tracking
+    Lambda = 1000 it chatters: more than four times."""
+    from nlsoft_min.experiments import DISTURB_LAM, DISTURB_Q, disturb
+    for name in ("fc", "gru"):
+        doc = disturb(load_model(f"weights/{name}.json"), seed=0)
+        assert doc["Q"] == list(DISTURB_Q) and doc["Lam"] == list(DISTURB_LAM)
+        assert doc["rejection_ratio"] <= 0.5 and doc["faults"] == 0, (name, doc)
+        c = doc["y2_change_mm"]
+        assert c["open"] < -3.0 and c["closed"] > c["open"] / 2.0, (name, c)
+    w = doc["y2_ripple_mm"]
+    assert w["closed"] < 2.0 * w["undisturbed"] and w["open"] < 2.0 * w["undisturbed"], w
+    light = disturb(load_model("weights/gru.json"), seed=0,
+                    config=ControllerConfig(Q=DISTURB_Q, Lam=(1000.0, 1000.0)))
+    assert light["y2_ripple_mm"]["closed"] > 4.0 * light["y2_ripple_mm"]["undisturbed"]
+
+
 def test_demo_command_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "nlsoft_min", "demo", "--out", str(tmp_path),
                         "--json", str(tmp_path / "d.json")],
@@ -176,6 +195,13 @@ def test_table_disturb_robust_command_lines(tmp_path):
     assert r.returncode == 0, r.stderr
     doc = json.loads(out.read_text())
     assert "rejection_ratio" in doc and f"{doc['rejection_ratio']:.3f}" in r.stdout
+    assert doc["Q"] == list(experiments.DISTURB_Q)  # the experiment's own default
+    for q, said in (("1,x,1", "--Q '1,x,1'"), ("1,1", "Q = (1.0, 1.0)"),
+                    ("1,nan,1", "Q = (1.0, nan, 1.0)"), ("-1,1,1", "Q = (-1.0, 1.0, 1.0)")):
+        r = subprocess.run([sys.executable, "-m", "nlsoft_min", "track", "--seconds", "1",
+                            f"--Q={q}"], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+            r.stderr.strip()] and said in r.stderr, (q, r.stderr)
     r = subprocess.run([sys.executable, "-m", "nlsoft_min", "disturb", "--load-g", "-1"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
