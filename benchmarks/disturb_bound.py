@@ -18,8 +18,10 @@ Q, and the rejection_ratio that command would give:
 3. du minimises |Q^(1/2) (mean deviation)|^2 by Gauss-Newton on the twin (Jacobian by
    central differences of DELTA_RAD), GN_ITERATIONS times.
 
-du = 0 is the open loop. With Q = I the answer bounds what the shipped controller
-(Q = I) can reach; Q = (0, 0, 1) is what a controller that only cared about y2 could.
+du = 0 holds the window's mean undisturbed command, near ``disturb``'s open loop (which
+replays the undisturbed commands). With Q = I the answer is where an ideal controller
+with the tracking weights would settle; Q = (0, 0, 1) one that only cared about y2.
+``jacobian_mm_per_rad`` is the one of the last iteration.
 """
 
 from __future__ import annotations
@@ -39,14 +41,14 @@ from nlsoft_min.experiments import (
     run_path,
     settle,
 )
-from nlsoft_min.model import M_INPUTS, load_model
+from nlsoft_min.model import M_INPUTS, N_OUTPUTS, load_model
 from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
 
 WEIGHTS = Path(__file__).resolve().parent.parent / "weights"
 MODEL = "gru"  # the shipped default; its undisturbed run sets the hold point
 DELTA_RAD = 0.02  # [rad] central-difference step of the twin's Jacobian
 GN_ITERATIONS = 4
-WEIGHTINGS = {"Q = I": (1.0, 1.0, 1.0), "Q = y2 only": (0.0, 0.0, 1.0)}
+WEIGHTINGS = {"Q = I": (1.0, 1.0, 1.0), "Q = y2 only": (0.0, 0.0, 1.0)}  # Q [1/mm^2]
 
 
 def window_deviation(twin, u_rad, y_base_mm, load_g):
@@ -77,7 +79,7 @@ def bound(seed: int = 0, load_g: float = LOAD_G) -> dict:
         du = np.zeros(M_INPUTS)
         for _ in range(GN_ITERATIONS):
             d = window_deviation(twin, u_base + du, y_base, load_g)
-            J = np.zeros((3, M_INPUTS))
+            J = np.zeros((N_OUTPUTS, M_INPUTS))
             for j in range(M_INPUTS):
                 e = np.zeros(M_INPUTS)
                 e[j] = DELTA_RAD

@@ -503,6 +503,10 @@ def cmd_hil(args) -> int:
 
     if (args.port is None) == (not args.simulate_device):
         raise InputError("hil: give --port PORT or --simulate-device (one of them)")
+    if args.Q is not None or args.Lam is not None:
+        # START carries N and the mode only: the board would run its default Q and Lambda
+        raise InputError("hil: --Q and --Lam cannot reach the board (START sends --horizon "
+                         "and --mode only)")
     for path, suffixes in ((args.csv, (".csv",)), (args.json, (".json",))):
         if path and path != "-":
             _check_out(path, suffixes)

@@ -47,15 +47,16 @@ EM_AMPLITUDE = 0.05  # PlantParams.em_disturbance during the EM window (fraction
 # Output weights Q of the disturbance experiment [1/mm^2]: the authors' FC script's
 # Q = diag(1e-3, 1e3, 1e3) per m^2 against Lambda = I (FACTS.md), y0 all but free. The
 # load pushes y0 up and y2 down, where either servo moves them together: with Q = I the
-# best constant command on the twin leaves 0.79 of the y2 drop
-# (benchmarks/disturb_bound.py), so Q = I cannot reach rejection_ratio 0.5.
+# best constant command on the twin's true position leaves 0.79 of the y2 drop
+# (benchmarks/disturb_bound.py), far from rejection_ratio 0.5.
 DISTURB_Q = (1e-6, 1.0, 1.0)
-# Input-rate weights Lambda of the disturbance experiment [1/rad^2]: twice the tracking
-# default. The load lowers the mesh's resonance, and with 1000 the loaded loop rings (the
-# GRU's y2 ripple 0.6-0.9 mm against 0.1 unloaded); 2000 is the lightest of 1000, 2000,
-# 4000, 8000 that takes it to 0.16 mm (docs/results.md, "Disturbance").
+# Input-rate weights Lambda of the disturbance experiment [1/rad^2], chosen for the GRU
+# (the shipped default). The load lowers the mesh's resonance, and with the tracking
+# Lambda the loaded loop rings (the GRU's y2 ripple 0.6-0.9 mm against 0.1 unloaded);
+# 2000 is the lightest of 1000, 2000, 4000, 8000 that takes it to 0.16 mm. FC's still
+# rings at 0.37 (docs/results.md, "Disturbance").
 DISTURB_LAM = (2000.0, 2000.0)
-RIPPLE_SAMPLES = 15  # [samples] 125 ms: the moving mean the load window's ripple is taken about
+RIPPLE_SAMPLES = 15  # [samples] 125 ms, odd (centred): the moving mean of the load's ripple
 
 
 def plant_params(overrides) -> PlantParams:

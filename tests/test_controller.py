@@ -103,6 +103,10 @@ BAD_WEIGHTS = [  # Q or Lambda of Eq. (cost) that ControllerConfig refuses, with
     {"Q": (1.0, np.nan, 1.0)}, {"Q": (1.0, 1.0)}, {"Q": (-1.0, 1.0, 1.0)}, {"Q": "abc"},
     {"Q": ((1.0, 2.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))}, {"Q": 5.0}, {"Q": None},
     {"Lam": (1.0, np.inf)}, {"Lam": ((1.0, 0.0), (0.0, -1.0))}, {"Lam": (1.0, 1.0, 1.0)},
+    {"Q": "123"}, {"Q": ("1", "1", "1")}, {"Q": (True, 1.0, 1.0)}, {"Q": {0: 1, 1: 1, 2: 1}},
+    {"Q": ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), "100")}, {"Q": (10**400, 1.0, 1.0)},
+    {"Q": ((1.0, 2.0, 0.0), (2.0, 1.0, 0.0), (0.0, 0.0, 1.0))},  # symmetric, indefinite
+    {"Lam": ((1.0, 2.0), (2.0, 1.0))},
 ]
 
 
@@ -112,6 +116,14 @@ def test_bad_output_or_rate_weights_are_refused_with_one_line(bad):
     with pytest.raises(InputError) as e:
         ControllerConfig(**bad)
     assert str(e.value).startswith(f"{name} = {value!r}: need ") and "\n" not in str(e.value)
+
+
+def test_weights_as_arrays_or_semidefinite_matrices_are_taken():
+    for Q in (np.ones(3), np.eye(3), ((1.0, -0.5, 0.0), (-0.5, 1.0, 0.0), (0.0, 0.0, 0.0))):
+        assert ControllerConfig(Q=Q).Q is Q
+    with pytest.raises(InputError) as e:  # an array's repr spans lines; the error does not
+        ControllerConfig(Q=np.diag([1.0, 2.0, -3.0]))
+    assert "\n" not in str(e.value) and "[ 0., 0., -3.]" in str(e.value)
 
 
 def test_full_and_diagonal_weights_give_the_same_cost_terms():

@@ -149,13 +149,14 @@ def test_the_disturbance_settings_reject_the_load_without_chatter():
     y2 ripples while loaded less than twice as much as unloaded. With the tracking
     Lambda = 1000 it chatters: more than four times."""
     from nlsoft_min.experiments import DISTURB_LAM, DISTURB_Q, disturb
+    docs = {}
     for name in ("fc", "gru"):
-        doc = disturb(load_model(f"weights/{name}.json"), seed=0)
+        doc = docs[name] = disturb(load_model(f"weights/{name}.json"), seed=0)
         assert doc["Q"] == list(DISTURB_Q) and doc["Lam"] == list(DISTURB_LAM)
         assert doc["rejection_ratio"] <= 0.5 and doc["faults"] == 0, (name, doc)
         c = doc["y2_change_mm"]
         assert c["open"] < -3.0 and c["closed"] > c["open"] / 2.0, (name, c)
-    w = doc["y2_ripple_mm"]
+    w = docs["gru"]["y2_ripple_mm"]
     assert w["closed"] < 2.0 * w["undisturbed"] and w["open"] < 2.0 * w["undisturbed"], w
     light = disturb(load_model("weights/gru.json"), seed=0,
                     config=ControllerConfig(Q=DISTURB_Q, Lam=(1000.0, 1000.0)))

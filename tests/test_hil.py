@@ -578,3 +578,15 @@ def test_log_records_a_streaming_board_in_the_format_train_reads(tmp_path):
     assert np.max(np.abs(ds.u_rad - u_host)) < 1e-6  # float32 telemetry, %.7f
     # y holds the board's estimate y_hat (no motion capture on the board): near the path
     assert np.max(np.abs(ds.position_mm - np.asarray(path["points_mm"][1:]))) < 5.0
+
+
+def test_hil_refuses_what_it_cannot_send_to_the_board():
+    """One clear line, exit 2, no board started: no port at all; weights the START frame
+    cannot carry (it sends N and the mode only)."""
+    for args, said in ((["hil"], "--port PORT or --simulate-device"),
+                       (["hil", "--simulate-device", "--Q", "1,1,1"], "--Q and --Lam"),
+                       (["hil", "--simulate-device", "--Lam", "500,500"], "--Q and --Lam")):
+        r = subprocess.run([sys.executable, "-m", "nlsoft_min", *args], capture_output=True,
+                           text=True, timeout=120)
+        assert r.returncode == 2 and r.stderr.strip().splitlines() == [r.stderr.strip()]
+        assert said in r.stderr and r.stdout == "", (args, r.stderr)

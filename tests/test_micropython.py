@@ -167,7 +167,10 @@ CONFIG_WEIGHTS = [  # Q and Lambda settings, good and bad, as MicroPython's json
     {"Q": [1.0, 1.0, 1.0]}, {"Q": [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]]},
     {"Q": [1.0, -1.0, 1.0]}, {"Q": [1.0, 1.0]}, {"Q": "abc"}, {"Q": None},
     {"Q": [[1.0, 2.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, {"Lam": [1.0, 1.0, 1.0]},
-]  # and Lambda = (1, inf), which JSON cannot carry
+    {"Q": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, {"Q": ["1", "1", "1"]},
+    {"Q": [True, 1.0, 1.0]}, {"Q": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], "100"]},
+    {"Lam": [[1.0, -0.5], [-0.5, 1.0]]},
+]  # and, which JSON cannot carry: Lambda = (1, inf) and Q = (10**400, 1, 1)
 
 
 def test_controller_settings_are_checked_the_same_way_under_micropython():
@@ -176,7 +179,8 @@ import json
 from nlsoft.controller import ControllerConfig
 from nlsoft.errors import InputError
 said = []
-for settings in json.loads({json.dumps(json.dumps(CONFIG_WEIGHTS))}) + [{{"Lam": [1.0, 1e400]}}]:
+for settings in json.loads({json.dumps(json.dumps(CONFIG_WEIGHTS))}) + [
+        {{"Lam": [1.0, 1e400]}}, {{"Q": [10**400, 1.0, 1.0]}}]:
     try:
         ControllerConfig(**settings)
         said.append("ok")
@@ -185,13 +189,15 @@ for settings in json.loads({json.dumps(json.dumps(CONFIG_WEIGHTS))}) + [{{"Lam":
 print(json.dumps(said))
 """)
     expected = []
-    for settings in json.loads(json.dumps(CONFIG_WEIGHTS)) + [{"Lam": [1.0, 1e400]}]:
+    for settings in json.loads(json.dumps(CONFIG_WEIGHTS)) + [
+            {"Lam": [1.0, 1e400]}, {"Q": [10**400, 1.0, 1.0]}]:
         try:
             ControllerConfig(**settings)
             expected.append("ok")
         except InputError as e:
             expected.append(str(e))
-    assert out == expected and expected[:2] == ["ok", "ok"] and "ok" not in expected[2:]
+    assert out == expected and expected[:2] == ["ok", "ok"] and expected[-3] == "ok"
+    assert "ok" not in expected[2:-3] + expected[-2:]
 
 
 FAULT_FEED = [  # (sensors, reference rows): what a broken rig or link can deliver

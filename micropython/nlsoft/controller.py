@@ -92,8 +92,9 @@ class ControllerConfig:
             raise InputError(f"servo limits must be {M_INPUTS} pairs with u_min < u_max")
         for name, value, size in (("Q", self.Q, N_OUTPUTS), ("Lam", self.Lam, M_INPUTS)):
             if not _is_weight_matrix(value, size):
-                raise InputError(f"{name} = {value!r}: need {size} finite weights >= 0, or a "
-                                 f"symmetric ({size}, {size}) matrix of them")
+                shown = " ".join(repr(value).split())  # one line, arrays too
+                raise InputError(f"{name} = {shown}: need {size} finite weights >= 0, or a "
+                                 f"symmetric positive semidefinite ({size}, {size}) matrix")
         if self.r_rad is None:
             self.r_rad = tuple(hi - lo)
         if self.b_rad is None:
@@ -231,22 +232,59 @@ def _as_array(value, dtype):
 
 
 def _is_weight_matrix(value, size) -> bool:
-    """Q or Lambda of Eq. (cost): ``size`` diagonal weights, or a (size, size) symmetric
-    matrix, all finite, with a diagonal >= 0 (a negative weight would reward an error)."""
-    try:
-        if len(value) != size:
-            return False
-        diagonal = [float(v) for v in value]
+    """Q or Lambda of Eq. (cost): ``size`` finite diagonal weights >= 0, or a (size, size)
+    symmetric positive semidefinite matrix (anything else would reward some error)."""
+    rows = _sequence(value)
+    if rows is None or len(rows) != size:
+        return False
+    diagonal = [_number(v) for v in rows]
+    if all(w is not None for w in diagonal):
         return all(math.isfinite(w) and w >= 0.0 for w in diagonal)
-    except TypeError:  # rows, not numbers: a full matrix (or not numbers at all)
-        pass
-    except ValueError:
+    W = []  # (size, size)
+    for row in rows:
+        r = _sequence(row)
+        if r is None or len(r) != size:
+            return False
+        W.append([_number(v) for v in r])
+    if any(w is None or not math.isfinite(w) for r in W for w in r):
         return False
+    if any(W[i][j] != W[j][i] for i in range(size) for j in range(i)):
+        return False
+    return _positive_semidefinite(W)
+
+
+def _sequence(value):
+    """``value`` as a list if it is a list, tuple or array of at least one dimension."""
+    if isinstance(value, (list, tuple)) or len(getattr(value, "shape", ())) >= 1:
+        return list(value)
+    return None
+
+
+def _number(value):
+    """``value`` as a float if it is a real number, else None (bools and text are not)."""
+    if isinstance(value, (bool, str, bytes)):
+        return None
     try:
-        W = [[float(v) for v in row] for row in value]  # (size, size)
-    except (TypeError, ValueError):
-        return False
-    if any(len(row) != size for row in W):
-        return False
-    return all(math.isfinite(W[i][j]) and W[i][j] == W[j][i] and (i != j or W[i][i] >= 0.0)
-               for i in range(size) for j in range(size))
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
+def _positive_semidefinite(W) -> bool:
+    """Symmetric ``W`` (lists) has no negative eigenvalue: Gaussian elimination without
+    pivoting keeps every pivot >= 0, and a zero pivot leaves a zero column below it."""
+    n = len(W)
+    A = [list(r) for r in W]
+    tol = 1e-12 * max(1.0, max(abs(w) for r in W for w in r))
+    for k in range(n):
+        if A[k][k] < -tol:
+            return False
+        if A[k][k] <= tol:
+            if any(abs(A[i][k]) > tol for i in range(k + 1, n)):
+                return False
+            continue
+        for i in range(k + 1, n):
+            f = A[i][k] / A[k][k]
+            for j in range(k + 1, n):
+                A[i][j] -= f * A[k][j]
+    return True
