@@ -51,10 +51,10 @@ EM_AMPLITUDE = 0.05  # PlantParams.em_disturbance during the EM window (fraction
 # (benchmarks/disturb_bound.py), far from rejection_ratio 0.5.
 DISTURB_Q = (1e-6, 1.0, 1.0)
 # Input-rate weights Lambda of the disturbance experiment [1/rad^2], chosen for the GRU
-# (the shipped default). The load lowers the mesh's resonance, and with the tracking
-# Lambda the loaded loop rings (the GRU's y2 ripple 0.6-0.9 mm against 0.1 unloaded);
-# 2000 is the lightest of 1000, 2000, 4000, 8000 that takes it to 0.16 mm. FC's still
-# rings at 0.37 (docs/results.md, "Disturbance").
+# (the shipped default). The load lowers the mesh's resonance, and with 1000 the loaded
+# loop rings (the GRU's y2 ripple 0.6-0.9 mm against 0.1 unloaded); 2000 is the lightest
+# of 1000, 2000, 4000, 8000 that takes it to 0.16 mm. FC's still rings at 0.37
+# (docs/results.md, "Disturbance").
 DISTURB_LAM = (2000.0, 2000.0)
 RIPPLE_SAMPLES = 15  # [samples] 125 ms, odd (centred): the moving mean of the load's ripple
 
