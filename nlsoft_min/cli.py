@@ -370,8 +370,9 @@ def cmd_disturb(args) -> int:
           f"its estimate by {c['estimate']:+.3f} mm; without the disturbances the point "
           f"is held to {doc['undisturbed_rmse_mm']:.3f} mm RMSE")
     w = doc["y2_ripple_mm"]
-    print(f"  ripple of y2 while loaded {w['closed']:.3f} mm closed loop, {w['open']:.3f} open "
-          f"loop, {w['undisturbed']:.3f} undisturbed")
+    print(f"  ripple of y2 while loaded {w['closed']:.3f} mm closed loop (strongest at "
+          f"{w['closed_peak_hz']:.1f} Hz), {w['open']:.3f} open loop, {w['undisturbed']:.3f} "
+          "undisturbed")
     print(f"EM interference over {doc['em_window_s'][0]:g}-{doc['em_window_s'][1]:g} s: y2 "
           f"deviation {e['closed']:.3f} mm closed loop, {e['open']:.3f} mm open loop; mean "
           f"sensor change {doc['sensor_change']['em']:.3f}")

@@ -241,10 +241,14 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
     def change(run, key):  # signed mean change of y2 (or its estimate) over the load
         return float(np.mean(run[key][load, 2] - base[key][load, 2]))
 
-    def ripple(run):  # std of y2 about its RIPPLE_SAMPLES moving mean over the load [mm]
+    def ripple_part(run):  # (L,) y2 about its RIPPLE_SAMPLES moving mean over the load [mm]
         y2 = run["position_mm"][load, 2]
         mean = np.convolve(y2, np.full(RIPPLE_SAMPLES, 1.0 / RIPPLE_SAMPLES), "valid")
-        return float(np.std(y2[RIPPLE_SAMPLES // 2:][:len(mean)] - mean))
+        return y2[RIPPLE_SAMPLES // 2:][:len(mean)] - mean
+
+    def ripple_peak_hz(run):  # the strongest frequency of that ripple
+        spectrum = np.abs(np.fft.rfft(ripple_part(run)))
+        return float(np.fft.rfftfreq(len(ripple_part(run)), DT_S)[np.argmax(spectrum)])
 
     load, em = _window(base, LOAD_WINDOW_S), _window(base, EM_WINDOW_S)
     closed_mm, open_mm = deviation(closed, LOAD_WINDOW_S), deviation(open_, LOAD_WINDOW_S)
@@ -261,8 +265,10 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
                          "open": change(open_, "position_mm"),
                          "estimate": change(closed, "y_hat_mm")},
         "undisturbed_rmse_mm": rmse_mm(base),  # how well the point is held without them
-        "y2_ripple_mm": {"closed": ripple(closed), "open": ripple(open_),
-                         "undisturbed": ripple(base)},
+        "y2_ripple_mm": {"closed": float(np.std(ripple_part(closed))),
+                         "open": float(np.std(ripple_part(open_))),
+                         "undisturbed": float(np.std(ripple_part(base))),
+                         "closed_peak_hz": ripple_peak_hz(closed)},
         "y2_deviation_em_mm": {"closed": deviation(closed, EM_WINDOW_S),
                                "open": deviation(open_, EM_WINDOW_S)},
         "u0_change_rad": float(np.mean(closed["u_rad"][load, 0] - base["u_rad"][load, 0])),

@@ -160,7 +160,8 @@ def test_the_disturbance_settings_reject_the_load_without_chatter():
     assert w["closed"] < 2.0 * w["undisturbed"] and w["open"] < 2.0 * w["undisturbed"], w
     light = disturb(load_model("weights/gru.json"), seed=0,
                     config=ControllerConfig(Q=DISTURB_Q, Lam=(1000.0, 1000.0)))
-    assert light["y2_ripple_mm"]["closed"] > 4.0 * light["y2_ripple_mm"]["undisturbed"]
+    ring = light["y2_ripple_mm"]
+    assert ring["closed"] > 4.0 * ring["undisturbed"] and 10.0 < ring["closed_peak_hz"] < 13.0
 
 
 def test_demo_command_line(tmp_path):
