@@ -74,7 +74,7 @@ LONG_COMMANDS = {
     "nlsoft-min table --runs 10 --markdown docs/results.md": ">60 s: as `table --runs 10`",
     "nlsoft-min table --runs 10 --Lam 500,500": ">60 s: as `table --runs 10`",
     "nlsoft-min track --weights weights/gru.json --path pringle --runs 2 --Lam 300,300":
-        "9.4 s; the suite runs `track --runs 2 --Lam 2000,2000`, the same work",
+        "9.7 s; the suite runs `track --runs 2 --Lam 2000,2000`, the same work",
     "nlsoft-min train --model fc|gru|lstm --data FILE --folds 10 --out weights/NAME.json "
     "--json OUT": "44.1 s: 10-fold training, on the one-repeat INPUT_LOG",
     "nlsoft-min train --model gru --data FILE.csv --folds 10 --out weights/my_gru.json "
