@@ -246,12 +246,13 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
         mean = np.convolve(y2, np.full(RIPPLE_SAMPLES, 1.0 / RIPPLE_SAMPLES), "valid")
         return y2[RIPPLE_SAMPLES // 2:][:len(mean)] - mean
 
-    def ripple_peak_hz(run):  # the strongest frequency of that ripple
-        spectrum = np.abs(np.fft.rfft(ripple_part(run)))
-        return float(np.fft.rfftfreq(len(ripple_part(run)), DT_S)[np.argmax(spectrum)])
+    def peak_hz(ripple):  # the strongest frequency of a ripple
+        return float(np.fft.rfftfreq(len(ripple), DT_S)[np.argmax(np.abs(np.fft.rfft(ripple)))])
 
     load, em = _window(base, LOAD_WINDOW_S), _window(base, EM_WINDOW_S)
     closed_mm, open_mm = deviation(closed, LOAD_WINDOW_S), deviation(open_, LOAD_WINDOW_S)
+    ripples = {"closed": ripple_part(closed), "open": ripple_part(open_),
+               "undisturbed": ripple_part(base)}
     return {
         "path": DISTURB_PATH, "load_g": load_g, "seed": seed,
         "Q": np.asarray(config.Q, dtype=float).tolist(),
@@ -265,10 +266,8 @@ def disturb(model, seed: int = 0, config=None, load_g: float = LOAD_G, params=No
                          "open": change(open_, "position_mm"),
                          "estimate": change(closed, "y_hat_mm")},
         "undisturbed_rmse_mm": rmse_mm(base),  # how well the point is held without them
-        "y2_ripple_mm": {"closed": float(np.std(ripple_part(closed))),
-                         "open": float(np.std(ripple_part(open_))),
-                         "undisturbed": float(np.std(ripple_part(base))),
-                         "closed_peak_hz": ripple_peak_hz(closed)},
+        "y2_ripple_mm": dict({k: float(np.std(r)) for k, r in ripples.items()},
+                             closed_peak_hz=peak_hz(ripples["closed"])),
         "y2_deviation_em_mm": {"closed": deviation(closed, EM_WINDOW_S),
                                "open": deviation(open_, EM_WINDOW_S)},
         "u0_change_rad": float(np.mean(closed["u_rad"][load, 0] - base["u_rad"][load, 0])),
