@@ -9,6 +9,7 @@ only after its inputs were read and checked.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -32,7 +33,7 @@ from nlsoft_min.model import (
     save_model,
 )
 from nlsoft_min.plant import check_mass
-from nlsoft_min.train import TrainConfig, evaluate, train
+from nlsoft_min.train import TrainConfig, check_data, evaluate, train
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"  # the shipped weights
 # `nlsoft-min train-all` collects this data set. With loads hung on and off (up to 150 g,
@@ -58,10 +59,13 @@ def _log(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+_json_stdout = sys.stdout  # where "--json -" writes; main() sends the summaries to stderr then
+
+
 def _write_text(path: str, text: str) -> None:
     """Write ``text`` to ``path`` ("-" is stdout) through a temporary file."""
     if path == "-":
-        sys.stdout.write(text)
+        _json_stdout.write(text)
         return
     with atomic_open(path) as f:
         f.write(text)
@@ -72,12 +76,19 @@ def _write_json(path: str | None, doc) -> None:
         _write_text(path, json.dumps(doc, indent=2) + "\n")
 
 
-def _check_out(path: str, suffixes) -> None:
+def _check_writable(option: str, path: str) -> None:
+    """InputError unless ``path`` names a file that can be written: not a folder, in one."""
+    target = Path(path)
+    if target.is_dir():
+        raise InputError(f"{option} {path}: is a folder, expected a file name")
+    if not target.resolve().parent.is_dir():
+        raise InputError(f"{option} {path}: folder {target.resolve().parent} does not exist")
+
+
+def _check_out(option: str, path: str, suffixes) -> None:
     if Path(path).suffix.lower() not in suffixes:
-        raise InputError(f"{path}: output must end in {' or '.join(suffixes)}")
-    parent = Path(path).resolve().parent
-    if not parent.is_dir():
-        raise InputError(f"{path}: folder {parent} does not exist")
+        raise InputError(f"{option} {path}: output must end in {' or '.join(suffixes)}")
+    _check_writable(option, path)
 
 
 def _positive(name, value):
@@ -85,10 +96,36 @@ def _positive(name, value):
         raise InputError(f"{name} {value}: must be at least 1")
 
 
+OUTPUT_FILES = ("json", "csv", "plot", "markdown")  # file options whose folder must exist
+
+
+def _check_common(args) -> None:
+    """The options many commands share, checked before any work, so that a bad one never
+    leaves a half-done job on disk (weights written, then the report refused)."""
+    for name in ("seed", "data_seed"):
+        value = getattr(args, name, None)
+        if value is not None and value < 0:
+            raise InputError(f"--{name.replace('_', '-')} {value}: must be 0 or more")
+    seconds = getattr(args, "seconds", None)
+    if seconds is not None and not (np.isfinite(seconds) and seconds > 0):
+        raise InputError(f"--seconds {seconds:g}: must be a positive number of seconds")
+    for name in OUTPUT_FILES:
+        path = getattr(args, name, None)
+        if path and path != "-":
+            _check_writable(f"--{name}", path)
+
+
+def _scored_seconds(seconds) -> None:
+    """A run scored by its RMSE must outlast the ramp-in (experiments.rmse_mm)."""
+    if seconds is not None and seconds <= experiments.RAMP_S:
+        raise InputError(f"--seconds {seconds:g}: must be longer than the "
+                         f"{experiments.RAMP_S:g} s ramp, after which the RMSE is scored")
+
+
 # ------------------------------------------------------------------------ commands
 def cmd_collect(args) -> int:
     _positive("--repeats", args.repeats)
-    _check_out(args.out, (".csv", ".npz"))
+    _check_out("--out", args.out, (".csv", ".npz"))
     t0 = time.time()
     check_mass("--max-load-g", args.max_load_g)
     dataset = data.collect(args.repeats, args.seed, log=_log, max_load_g=args.max_load_g)
@@ -113,7 +150,10 @@ def _train_config(args) -> TrainConfig:
 
 def _train_one(name, dataset, args, cfg, provenance, out) -> dict:
     t0 = time.time()
-    model, report = train(name, dataset, args.folds, cfg, log=_log)
+    try:
+        model, report = train(name, dataset, args.folds, cfg, log=_log)
+    except InputError as e:  # too little data for the folds or rollouts: name the data
+        raise InputError(f"{provenance['data'].get('file', 'the collected data')}: {e}") from None
     report["train_seconds"] = round(time.time() - t0, 1)
     model.provenance = {**provenance, "command": " ".join(["nlsoft-min"] + sys.argv[1:]),
                         **{k: report[k] for k in ("folds", "l2_mm", "rollout_l2_mm",
@@ -128,7 +168,7 @@ def cmd_train(args) -> int:
     if args.model not in ARCHITECTURES:
         raise InputError(f"--model {args.model!r}: unknown model, choose one of "
                          f"{', '.join(ARCHITECTURES)}")
-    _check_out(args.out, (".json",))
+    _check_out("--out", args.out, (".json",))
     cfg = _train_config(args)  # checked before the data are read
     dataset = data.load(args.data)
     provenance = {"data": {"file": str(args.data), "samples": len(dataset)}}
@@ -154,6 +194,11 @@ def cmd_train_all(args) -> int:
                            "command": f"nlsoft-min collect --repeats {args.repeats} "
                                       f"--seed {args.data_seed} "
                                       f"--max-load-g {args.max_load_g:g}"}}
+    for name in names:  # every model's data checked before the first is trained
+        try:
+            check_data(name, dataset, args.folds, cfg)
+        except InputError as e:
+            raise InputError(f"the collected data ({name}): {e}") from None
     reports = {}
     for name in names:
         seed = SHIPPED_SEEDS[name] if args.seed is None else args.seed
@@ -186,28 +231,41 @@ def results_table(reports) -> str:
     return "\n".join(lines)
 
 
-def _evaluate_models(paths, dataset) -> dict:
-    models = [(Path(p), load_model(p)) for p in paths]  # validate every file first
+def _evaluate_models(paths, dataset, source) -> dict:
+    """{label: errors} per weights file; the label is the model's architecture, or the
+    file as given when two files hold the same architecture (your GRU beside ours)."""
+    repeated = [p for i, p in enumerate(map(str, paths)) if p in map(str, paths[:i])]
+    if repeated:
+        raise InputError(f"--weights {repeated[0]}: given twice")
+    models = [(str(p), load_model(p)) for p in paths]  # validate every file first
+    archs = [model.architecture for _, model in models]
     results = {}
     for path, model in models:
-        res = evaluate(model, dataset)
-        res.update({"weights": str(path), "n_params": model.n_params,
+        try:
+            res = evaluate(model, dataset)
+        except InputError as e:
+            raise InputError(f"{source}: {e}") from None
+        res.update({"weights": path, "n_params": model.n_params,
                     "flash_bytes": model.flash_bytes,
                     "fits_flash": model.flash_bytes <= FLASH_LIMIT_BYTES})
-        results[model.architecture] = res
+        results[model.architecture if archs.count(model.architecture) == 1 else path] = res
     return results
 
 
 def _print_evaluation(results, title) -> None:
+    def mm(r, key, width):  # "-" where the data hold no rollout window
+        return f"{r[key]:{width}.3f}" if key in r else f"{'-':>{width}}"
+
+    width = max([8] + [len(name) + 2 for name in results])  # labels may be file names
     print(f"{title}; L2 errors in mm")
-    print(f"{'model':8}{'params':>6}{'bytes':>7}{'one step':>10}{'10-step rollout':>17}"
+    print(f"{'model':{width}}{'params':>6}{'bytes':>7}{'one step':>10}{'10-step rollout':>17}"
           f"{'free run':>10}")
     for name, r in results.items():
-        print(f"{name:8}{r['n_params']:6d}{r['flash_bytes']:7d}{r['l2_mm']:10.3f}"
-              f"{r.get('rollout_l2_mm', float('nan')):17.3f}{r['free_run_l2_mm']:10.3f}")
+        print(f"{name:{width}}{r['n_params']:6d}{r['flash_bytes']:7d}{r['l2_mm']:10.3f}"
+              f"{mm(r, 'rollout_l2_mm', 17)}{r['free_run_l2_mm']:10.3f}")
     first = next(iter(results.values()))
-    print(f"{'hold y_t':21}{first['hold_l2_mm']:10.3f}"
-          f"{first.get('hold_rollout_l2_mm', float('nan')):17.3f}{'-':>10}")
+    print(f"{'hold y_t':{width + 13}}{first['hold_l2_mm']:10.3f}"
+          f"{mm(first, 'hold_rollout_l2_mm', 17)}{'-':>10}")
 
 
 def cmd_evaluate(args) -> int:
@@ -218,7 +276,7 @@ def cmd_evaluate(args) -> int:
         _positive("--repeats", args.repeats)
         dataset = data.collect(args.repeats, args.seed, log=_log)
         title = f"fresh twin data: {args.repeats} repeats, seed {args.seed}"
-    results = _evaluate_models(args.weights, dataset)
+    results = _evaluate_models(args.weights, dataset, args.data or "the fresh twin data")
     _print_evaluation(results, title)
     _write_json(args.json, results)
     return 0
@@ -226,6 +284,7 @@ def cmd_evaluate(args) -> int:
 
 def cmd_track(args) -> int:
     _positive("--runs", args.runs)
+    _scored_seconds(args.seconds)
     model = load_model(args.weights)
     params = plant_params(args.plant)
     config = _config(args)
@@ -267,6 +326,7 @@ def _shipped(name) -> Path:
 def _config(args, Q=ControllerConfig.Q, Lam=ControllerConfig.Lam) -> ControllerConfig:
     """The controller's settings from --horizon, --mode, --Q and --Lam (defaults ``Q``,
     ``Lam``)."""
+    _positive("--horizon", args.horizon)
     return ControllerConfig(N=args.horizon, mode=args.mode,
                             Q=_weights("--Q", args.Q, N_OUTPUTS, Q),
                             Lam=_weights("--Lam", args.Lam, M_INPUTS, Lam))
@@ -325,6 +385,7 @@ def _replace_block(path: str, block: str) -> None:
 
 def cmd_table(args) -> int:
     _positive("--runs", args.runs)
+    _scored_seconds(args.seconds)
     if args.markdown:
         _read_block_file(args.markdown)  # before the long run, not after it
     models = {name: load_model(_shipped(name)) for name in ARCHITECTURES}
@@ -340,6 +401,7 @@ def cmd_table(args) -> int:
 
 def cmd_robust(args) -> int:
     _positive("--runs", args.runs)
+    _scored_seconds(args.seconds)
     model = load_model(args.weights)
     doc = experiments.robustness(model, args.path, args.runs, args.seed, _config(args),
                                  args.seconds, log=_log)
@@ -492,7 +554,7 @@ def cmd_deploy(args) -> int:
 def cmd_footprint(args) -> int:
     footprint.check_settings(args.steps, args.warmup, args.host_steps, args.jobs)
     if args.json and args.json != "-":
-        _check_out(args.json, (".json",))
+        _check_out("--json", args.json, (".json",))
     doc = footprint.measure(args.steps, args.warmup, args.host_steps, args.jobs, log=_log)
     print(footprint.table(doc))
     _write_json(args.json, doc)
@@ -508,9 +570,13 @@ def cmd_hil(args) -> int:
         # START carries N and the mode only: the board would run its default Q and Lambda
         raise InputError("hil: --Q and --Lam cannot reach the board (START sends --horizon "
                          "and --mode only)")
-    for path, suffixes in ((args.csv, (".csv",)), (args.json, (".json",))):
+    _scored_seconds(args.seconds)
+    if args.csv == "-" and args.json == "-":
+        raise InputError("--csv - and --json -: only one of them can go to standard output")
+    for option, path, suffixes in (("--csv", args.csv, (".csv",)),
+                                   ("--json", args.json, (".json",))):
         if path and path != "-":
-            _check_out(path, suffixes)
+            _check_out(option, path, suffixes)
     doc, result = hil.hil(args.port, args.simulate_device, args.weights, args.path,
                           args.seconds, args.seed, _config(args), args.rate, log=_log)
     if args.csv:
@@ -523,7 +589,7 @@ def cmd_hil(args) -> int:
 def cmd_log(args) -> int:
     from nlsoft_min import hil  # as in cmd_hil
 
-    _check_out(args.out, (".csv", ".npz"))
+    _check_out("--out", args.out, (".csv", ".npz"))
     doc = hil.record(args.port, args.out, args.seconds, log=_log)
     print(json.dumps(doc))
     return 0
@@ -667,7 +733,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the rig's measured neutral point [mm] (default: the twin's)")
     p.add_argument("--u0-deg", type=float, nargs=2, metavar=("U1", "U2"),
                    help="start pose [deg] (default: the twin's, -70 -50)")
-    p.add_argument("--stage", help="local staging folder (default: build/esp32)")
+    p.add_argument("--stage", help="local staging folder (default: build/esp32 in the "
+                   "repository)")
     p.add_argument("--dry-run", action="store_true",
                    help="print the files and mpremote commands; touch nothing")
     p.set_defaults(func=cmd_deploy)
@@ -708,9 +775,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    global _json_stdout
     args = build_parser().parse_args(argv)
+    _json_stdout = sys.stdout
+    # With --json -, standard output carries the JSON alone (it parses); summaries to stderr.
+    summary = sys.stderr if getattr(args, "json", None) == "-" else sys.stdout
     try:
-        return args.func(args)
+        _check_common(args)
+        with contextlib.redirect_stdout(summary):
+            return args.func(args)
     except InputError as e:
         sys.stderr.write(f"nlsoft-min: error: {e}\n")
         return 2

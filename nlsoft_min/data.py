@@ -21,6 +21,7 @@ from u_t, ..., u_{t-n_d+1}, y_t, ..., y_{t-d_d+1} and l_t.
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import os
 import warnings
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from nlsoft_min import excitation
+from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.files import atomic_open
 from nlsoft_min.plant import DT_S, M_SERVOS, N_AXES, W_SENSORS, PlantParams, SoftActuator
@@ -208,7 +210,8 @@ def load(path: str | os.PathLike) -> Dataset:
     Raises InputError, one line naming the file and the problem, if the file is missing
     or unreadable, has an unknown suffix, lacks a column or has an unexpected one, holds
     a value that is not a number or not finite (with its line/row and column), has the
-    wrong array shapes, or has fewer than 2 rows. CSV columns may come in any order.
+    wrong array shapes, has fewer than 2 rows, or holds a sensor value outside
+    ControllerConfig.sensor_range (not normalised). CSV columns may come in any order.
     """
     path = Path(path)
     suffix = _suffix(path)
@@ -223,7 +226,24 @@ def load(path: str | os.PathLike) -> Dataset:
     if table.shape[0] < 2:
         raise InputError(f"{path}: only {table.shape[0]} data row; at least 2 are needed")
     a, b, c = 1, 1 + M_SERVOS, 1 + M_SERVOS + W_SENSORS
+    lo, hi = ControllerConfig.sensor_range  # a model trained on others would never run
+    outside = np.argwhere((table[:, b:c] < lo) | (table[:, b:c] > hi))
+    if outside.size:
+        row, ch = outside[0]
+        raise InputError(f"{path}: {_place(path, row)}, column 'l{ch}': {table[row, b + ch]:g} "
+                         f"is outside [{lo:g}, {hi:g}], the range the controller accepts: "
+                         "normalise the sensors by their calibration maxima (docs/data.md)")
     return Dataset(table[:, 0], table[:, a:b], table[:, b:c], table[:, c:])
+
+
+def _place(path: Path, row: int) -> str:
+    """Where data row ``row`` (0-based) sits in the file, in the other messages' words:
+    the line of a CSV file (blank lines count, as an editor shows them), an NPZ row."""
+    if _suffix(path) == ".npz":
+        return f"row {row} (0-based)"
+    with open(path, encoding="utf-8-sig", newline="") as f:
+        rows = (number for number, line in enumerate(f, start=1) if number > 1 and line.strip())
+        return f"line {next(itertools.islice(rows, row, None))}"
 
 
 def _column_order(path: Path, header: list[str]) -> list[int]:

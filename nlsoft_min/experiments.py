@@ -17,7 +17,7 @@ import numpy as np
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES, horizon_derivatives, stencil_jacobians
 from nlsoft_min.errors import InputError
-from nlsoft_min.plant import DT_S, PlantParams, SoftActuator, check_mass
+from nlsoft_min.plant import DT_S, PlantParams, SoftActuator, check_mass, check_param
 from nlsoft_min.predictor import control_selections, predict_horizon
 from nlsoft_min.trajectories import PATHS, RAMP_S, make
 
@@ -75,6 +75,7 @@ def plant_params(overrides) -> PlantParams:
             raise InputError(f"--plant {item!r}: {value!r} is not a number") from None
         if isinstance(current, np.ndarray) or not np.isfinite(parsed):
             raise InputError(f"--plant {item!r}: {key} cannot be set to {value!r} here")
+        check_param(f"--plant {item!r}", key, parsed)
         setattr(params, key, parsed)
     return params
 
@@ -145,8 +146,17 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
             "dt_s": path.dt_s, "u0_rad": u_start, "y0_mm": neutral}
 
 
+def check_scored(T: int, dt_s: float) -> None:
+    """InputError unless a run of T samples outlasts the ramp-in that ``rmse_mm`` skips."""
+    if T <= int(round(RAMP_S / dt_s)):
+        raise InputError(f"a run of {T} samples ({T * dt_s:.3g} s) ends before the "
+                         f"{RAMP_S:g} s ramp, after which the RMSE is scored: make it longer "
+                         "(--seconds, or a longer path file)")
+
+
 def rmse_mm(run) -> float:
     """RMSE [mm] of the true position against the reference, after the ramp-in."""
+    check_scored(len(run["position_mm"]), run["dt_s"])
     start = int(round(RAMP_S / run["dt_s"]))
     err = run["position_mm"][start:] - run["reference_mm"][start:]
     return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
@@ -159,8 +169,8 @@ def track(model, path_name: str, runs: int = 1, seed: int = 0, params=None, conf
     results, times, faults = [], [], 0
     for r in range(runs):
         run = run_path(model, path_name, seed + r, params, config, seconds)
+        results.append(rmse_mm(run))  # first: it refuses a run too short to score
         _check_commands(run, config)
-        results.append(rmse_mm(run))
         times.append(run["step_s"])
         faults += run["faults"]
         if log:

@@ -41,7 +41,8 @@ def _pyplot():
         matplotlib.use("Agg")  # files only: no display needed, works on headless machines
         import matplotlib.pyplot as plt
     except ImportError as e:
-        raise InputError("matplotlib is not installed: pip install 'nlsoft-min[plot]'") from e
+        raise InputError('matplotlib is not installed: pip install -e ".[plot]" in the '
+                         'repository') from e
     return plt
 
 

@@ -16,7 +16,7 @@ State per plant of a batch (B plants in parallel, all arrays lead with B):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -85,6 +85,32 @@ def check_mass(name: str, value_g) -> None:
     """InputError naming ``name`` unless ``value_g`` is a finite mass >= 0 [g] (a load)."""
     if not (np.isfinite(value_g) and value_g >= 0):
         raise InputError(f"{name} {value_g!r}: must be a finite mass >= 0 [g]")
+
+
+# PlantParams scalars that must be > 0 (a rate, a time, a count, the mesh's stiffness) and
+# those that may be 0 (switched off); load_g is a mass (check_mass).
+POSITIVE_PARAMS = ("stiffness_scale", "servo_speed_rad_s", "servo_lag_s", "substeps")
+NON_NEGATIVE_PARAMS = ("hysteresis_scale", "creep_scale", "sensor_noise", "sensor_drift",
+                       "em_disturbance", "mocap_noise_mm")
+
+
+def changed_params(params) -> str:
+    """The scalar PlantParams that differ from the defaults, as KEY=VALUE text."""
+    default = PlantParams()
+    changed = [f"{f.name}={getattr(params, f.name)}" for f in fields(PlantParams)
+               if not isinstance(getattr(default, f.name), np.ndarray)
+               and np.any(getattr(params, f.name) != getattr(default, f.name))]
+    return ", ".join(changed) or "the defaults"
+
+
+def check_param(name: str, key: str, value) -> None:
+    """InputError naming ``name`` unless ``value`` is allowed for PlantParams.``key``."""
+    if key == "load_g":
+        check_mass(name, value)
+    elif key in POSITIVE_PARAMS and not value > 0:
+        raise InputError(f"{name}: {key} must be > 0")
+    elif key in NON_NEGATIVE_PARAMS and not value >= 0:
+        raise InputError(f"{name}: {key} must be >= 0 (0 switches it off)")
 
 
 @dataclass
@@ -207,22 +233,27 @@ class SoftActuator:
         k_hyst = K_HYST_N_MM * p.hysteresis_scale
         k_creep = (K_CREEP_N_MM * p.creep_scale)[None, :, None]  # (1, 2, 1)
         gravity_n = -load_kg * G_MM_S2 / 1000.0 * np.array([0.0, 0.0, 1.0])  # (1|B, 3)
-        for _ in range(n_sub):
-            rate = np.clip((goal - s.theta) / p.servo_lag_s, -p.servo_speed_rad_s,
-                           p.servo_speed_rad_s)
-            s.theta = s.theta + h * rate
-            tension, unit = tendon_tension(s.theta, s.x)
-            hardening = 1.0 + np.sum(s.x * s.x, axis=1, keepdims=True) / X_HARDEN_MM**2
-            force = (np.sum(tension[:, :, None] * unit, axis=1)  # tendons
-                     - k_mesh * hardening * s.x  # hardening elastic mesh
-                     - C_MESH_N_S_MM * (1.0 + np.abs(s.v) / V_DAMP_MM_S) * s.v
-                     - k_hyst * s.z  # Bouc-Wen
-                     - np.sum(s.q, axis=1)  # creep
-                     + gravity_n)
-            s.v = s.v + h * 1000.0 * force / mass_kg  # N/kg = m/s^2 -> mm/s^2
-            s.x = s.x + h * s.v
-            s.z = s.z + h * s.v * (BW_A - (BW_BETA * np.sign(s.v * s.z) + BW_GAMMA) * np.abs(s.z))
-            s.q = s.q + h * (k_creep * s.v[:, None, :] - s.q / TAU_CREEP_S[None, :, None])
+        with np.errstate(over="ignore", invalid="ignore"):  # a divergence is reported below
+            for _ in range(n_sub):
+                rate = np.clip((goal - s.theta) / p.servo_lag_s, -p.servo_speed_rad_s,
+                               p.servo_speed_rad_s)
+                s.theta = s.theta + h * rate
+                tension, unit = tendon_tension(s.theta, s.x)
+                hardening = 1.0 + np.sum(s.x * s.x, axis=1, keepdims=True) / X_HARDEN_MM**2
+                force = (np.sum(tension[:, :, None] * unit, axis=1)  # tendons
+                         - k_mesh * hardening * s.x  # hardening elastic mesh
+                         - C_MESH_N_S_MM * (1.0 + np.abs(s.v) / V_DAMP_MM_S) * s.v
+                         - k_hyst * s.z  # Bouc-Wen
+                         - np.sum(s.q, axis=1)  # creep
+                         + gravity_n)
+                s.v = s.v + h * 1000.0 * force / mass_kg  # N/kg = m/s^2 -> mm/s^2
+                s.x = s.x + h * s.v
+                s.z = s.z + h * s.v * (BW_A - (BW_BETA * np.sign(s.v * s.z) + BW_GAMMA)
+                                       * np.abs(s.z))
+                s.q = s.q + h * (k_creep * s.v[:, None, :] - s.q / TAU_CREEP_S[None, :, None])
+        if not (np.all(np.isfinite(s.x)) and np.all(np.isfinite(s.v))):
+            raise InputError(f"the twin's integration diverged: its parameters "
+                             f"({changed_params(p)}) are outside its working range")
 
     def _settle(self, s: MeshState, goal, duration_s):
         self._advance(s, goal, duration_s)

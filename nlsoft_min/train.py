@@ -150,10 +150,7 @@ def _objective(model, X, Y, starts, terms, grads=False):
 def _run_epochs(model, X, Y, tr_idx, va_idx, terms, epochs, lr, cfg, rng, log, label):
     """Adam epochs on the rollout terms, early stopping on the held-out rows; keeps the best."""
     K = max(k for k, _ in terms)
-    train_starts = rollout_starts(tr_idx, K)
-    val_starts = len(tr_idx) + rollout_starts(va_idx, K)  # rows of the held-out tail
-    if len(train_starts) == 0 or len(val_starts) == 0:
-        raise InputError(f"too little data for {K}-step rollouts: use more data or a smaller K")
+    train_starts, val_starts = _rollout_rows(tr_idx, va_idx, K)
     per_epoch = max(1, min(len(train_starts), cfg.max_samples_per_epoch // K))
     if len(val_starts) > per_epoch:  # evenly spaced, so every epoch is judged on the same rows
         val_starts = val_starts[np.linspace(0, len(val_starts) - 1, per_epoch).astype(int)]
@@ -185,6 +182,17 @@ def _run_epochs(model, X, Y, tr_idx, va_idx, terms, epochs, lr, cfg, rng, log, l
     for arr, saved in zip(arrays, best):
         arr[...] = saved
     return best_loss
+
+
+def _rollout_rows(tr_idx, va_idx, K: int):
+    """Start rows of the K-step rollouts in the training rows and in the held-out tail
+    (as rows of tr_idx + va_idx); InputError if either has none."""
+    train_starts = rollout_starts(tr_idx, K)
+    val_starts = len(tr_idx) + rollout_starts(va_idx, K)  # rows of the held-out tail
+    if len(train_starts) == 0 or len(val_starts) == 0:
+        raise InputError(f"too little data for {K}-step rollouts: use more data or a smaller "
+                         "--rollout-fresh-steps / --rollout-held-steps")
+    return train_starts, val_starts
 
 
 def _split(t_index, val_fraction):
@@ -236,6 +244,10 @@ def evaluate(model: RecursiveModel, dataset: Dataset, horizon: int = EVAL_HORIZO
     baseline (hold_l2_mm, hold_rollout_l2_mm); free_run_l2_mm: see ``free_run_l2``.
     """
     X, Y, t_index = windows(dataset, model.n_d, model.d_d)
+    if len(X) == 0:
+        raise InputError(f"{len(dataset)} samples hold no model input window (n_d = "
+                         f"{model.n_d}, d_d = {model.d_d} consecutive samples and the next "
+                         "one, in one episode)")
     return evaluate_windows(model, X, Y, t_index, horizon)
 
 
@@ -291,9 +303,29 @@ def fold_blocks(n_rows: int, folds: int):
         raise InputError(f"--folds {folds}: need at least 2 folds")
     edges = np.linspace(0, n_rows, folds + 2).astype(int)
     if np.any(np.diff(edges) < 2):
-        raise InputError(f"{folds} folds need more than {n_rows} windows of data")
+        raise InputError(f"--folds {folds}: too many for {n_rows} windows of data (each of "
+                         f"the {folds + 1} blocks needs at least 2)")
     return [(np.arange(0, edges[k]), np.arange(edges[k], edges[k + 1]))
             for k in range(1, folds + 1)]
+
+
+def check_data(architecture: str, dataset: Dataset, folds: int, cfg: TrainConfig):
+    """The windows (X, Y, t_index) and fold blocks of ``train``; InputError before any
+    training if the data cannot hold the folds, a rollout error per test block, or the
+    fine-tuning rollouts of the first fold (which trains on the fewest rows)."""
+    if architecture not in ARCHITECTURES:
+        raise InputError(f"unknown model {architecture!r}: choose one of "
+                         f"{', '.join(ARCHITECTURES)}")
+    spec = ARCHITECTURES[architecture]
+    X, Y, t_index = windows(dataset, spec["n_d"], spec["d_d"])
+    blocks = fold_blocks(len(X), folds)
+    if any(len(rollout_starts(t_index[te], EVAL_HORIZON)) == 0 for _, te in blocks):
+        raise InputError(f"--folds {folds}: too many for {len(X)} windows of data (a test "
+                         f"block holds no {EVAL_HORIZON} consecutive samples of one episode)")
+    if rollout_terms(cfg):
+        _rollout_rows(*_split(t_index[blocks[0][0]], cfg.val_fraction),
+                      max(k for k, _ in rollout_terms(cfg)))
+    return X, Y, t_index, blocks
 
 
 def train(architecture: str, dataset: Dataset, folds: int = 10, cfg: TrainConfig | None = None,
@@ -307,13 +339,9 @@ def train(architecture: str, dataset: Dataset, folds: int = 10, cfg: TrainConfig
     ("teacher_forced"), which measures whether the rollout training helps.
     """
     cfg = cfg or TrainConfig()
-    if architecture not in ARCHITECTURES:
-        raise InputError(f"unknown model {architecture!r}: choose one of "
-                         f"{', '.join(ARCHITECTURES)}")
-    spec = ARCHITECTURES[architecture]
-    X, Y, t_index = windows(dataset, spec["n_d"], spec["d_d"])
+    X, Y, t_index, blocks = check_data(architecture, dataset, folds, cfg)
     after, before = [], []
-    for k, (tr, te) in enumerate(fold_blocks(len(X), folds)):
+    for k, (tr, te) in enumerate(blocks):
         label = f"fold {k + 1}/{folds}"
         fold_cfg = TrainConfig(**{**asdict(cfg), "seed": cfg.seed + k})
         model = RecursiveModel(architecture, seed=cfg.seed + k)

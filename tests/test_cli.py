@@ -52,7 +52,9 @@ def test_train_writes_weights_and_a_json_report(log_csv, tmp_path):
     assert weights["provenance"]["l2_mm"] == report["l2_mm"]
     evaluated = run("evaluate", "--weights", out, "--data", log_csv, "--json", "-")
     assert evaluated.returncode == 0, evaluated.stderr
-    assert "one step" in evaluated.stdout and "free run" in evaluated.stdout
+    # --json -: the JSON alone on stdout, the readable summary on stderr
+    assert json.loads(evaluated.stdout)["gru"]["weights"] == str(out)
+    assert "one step" in evaluated.stderr and "free run" in evaluated.stderr
 
 
 def test_unknown_model_name(log_csv, tmp_path):
@@ -151,3 +153,128 @@ def test_bad_load_masses(tmp_path):
         assert_clean_error(run("train-all", "--max-load-g", bad, "--out-dir", tmp_path),
                            "--max-load-g")
     assert not any(tmp_path.iterdir())
+
+
+def test_a_report_path_in_a_missing_folder_is_refused_before_any_work(log_csv, tmp_path):
+    weights = tmp_path / "mine.json"
+    weights.write_text("my weights")  # must survive the refused command
+    assert_clean_error(run("train", "--model", "gru", "--data", log_csv, "--folds", 2,
+                           "--out", weights, "--json", tmp_path / "nodir" / "r.json"),
+                       "--json", "nodir", "does not exist")
+    assert weights.read_text() == "my weights"
+    assert_clean_error(run("demo", "--out", tmp_path, "--json", tmp_path / "nodir" / "d.json"),
+                       "--json", "nodir")
+    assert_clean_error(run("hil", "--simulate-device", "--csv", tmp_path / "nodir" / "r.csv"),
+                       "--csv", "nodir")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json"]
+
+
+def test_json_to_stdout_is_the_json_alone():
+    result = run("track", "--seconds", 1.5, "--json", "-")
+    assert result.returncode == 0, result.stderr
+    doc = json.loads(result.stdout)
+    assert doc["path"] == "eight" and np.isfinite(doc["rmse_mm"]["mean"])
+    assert "eight: RMSE" in result.stderr
+
+
+def test_evaluate_keeps_two_files_of_one_architecture_apart(log_csv, tmp_path):
+    from nlsoft_min.cli import WEIGHTS_DIR
+    from nlsoft_min.model import RecursiveModel, save_model
+
+    mine = tmp_path / "my_gru.json"
+    save_model(RecursiveModel("gru", seed=3), mine)  # untrained: far worse than the shipped
+    shipped = WEIGHTS_DIR / "gru.json"
+    result = run("evaluate", "--weights", shipped, mine, "--data", log_csv, "--json", "-")
+    assert result.returncode == 0, result.stderr
+    doc = json.loads(result.stdout)
+    assert set(doc) == {str(shipped), str(mine)}
+    assert doc[str(shipped)]["l2_mm"] < doc[str(mine)]["l2_mm"]
+    assert str(mine) in result.stderr  # the summary row names the file
+
+
+@pytest.mark.parametrize("command", [("collect", "--repeats", 1), ("track",),
+                                     ("evaluate", "--weights", "weights/gru.json"),
+                                     ("demo",)])
+def test_a_negative_seed_is_refused(command, tmp_path):
+    out = ("--out", tmp_path / "a.csv") if command[0] == "collect" else ()
+    assert_clean_error(run(*command, *out, "--seed", -1), "--seed -1", "0 or more")
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("seconds, fragment", [(0, "positive"), (-1, "positive"),
+                                               ("nan", "positive"), ("inf", "positive"),
+                                               (0.005, "ramp"), (1, "ramp")])
+def test_bad_run_lengths_are_refused(seconds, fragment):
+    assert_clean_error(run("track", "--seconds", seconds), "--seconds", fragment)
+
+
+def test_a_run_too_short_to_score_is_refused(tmp_path):
+    hil = run("hil", "--simulate-device", "--seconds", 0)
+    assert_clean_error(hil, "--seconds", "positive")
+    one = tmp_path / "one.csv"
+    one.write_text("t,y0,y1,y2\n0,0,0,0\n")
+    assert_clean_error(run("track", "--path", one), "0 samples", "ramp")
+    short = tmp_path / "short.csv"  # 0.5 s: over before the 1 s ramp that the RMSE skips
+    short.write_text("t,y0,y1,y2\n" + "".join(f"{k / 120:.6f},0,0,0\n" for k in range(60)))
+    assert_clean_error(run("track", "--path", short), "ramp", "--seconds")
+
+
+@pytest.mark.parametrize("setting, fragment", [("load_g=-50", "mass"),
+                                               ("stiffness_scale=-1", "> 0"),
+                                               ("substeps=0", "> 0"),
+                                               ("sensor_noise=-0.01", ">= 0")])
+def test_plant_settings_out_of_range_are_refused(setting, fragment):
+    assert_clean_error(run("track", "--plant", setting), "--plant", setting.split("=")[0],
+                       fragment)
+
+
+def test_too_little_data_names_the_file_and_the_option(log_csv, tmp_path):
+    lines = log_csv.read_text().splitlines()
+    tiny = tmp_path / "tiny.csv"
+    tiny.write_text("\n".join(lines[:4]) + "\n")  # 3 samples
+    assert_clean_error(run("train", "--model", "fc", "--data", tiny, "--folds", 2,
+                           "--out", tmp_path / "w.json"), "tiny.csv", "--folds 2")
+    small = tmp_path / "small.csv"
+    small.write_text("\n".join(lines[:100]) + "\n")  # 99 samples: fewer than a 240-step rollout
+    assert_clean_error(run("train", "--model", "fc", "--data", small, "--folds", 2,
+                           "--epochs", 1, "--rollout-fresh-steps", 240, "--out",
+                           tmp_path / "w.json"), "small.csv", "--rollout-fresh-steps")
+    two = tmp_path / "two.csv"
+    two.write_text("\n".join(lines[:3]) + "\n")
+    assert_clean_error(run("evaluate", "--weights", "weights/fc.json", "--data", two),
+                       "two.csv", "no model input window")
+    assert not (tmp_path / "w.json").exists()
+
+
+def test_a_zero_horizon_names_the_option():
+    assert_clean_error(run("track", "--horizon", 0), "--horizon 0")
+
+
+def test_outputs_that_cannot_be_written_are_refused_first(log_csv, tmp_path):
+    assert_clean_error(run("track", "--json", tmp_path), "--json", "is a folder")
+    assert_clean_error(run("hil", "--simulate-device", "--csv", "-", "--json", "-"),
+                       "--csv - and --json -")
+    assert_clean_error(run("evaluate", "--weights", "weights/gru.json", "weights/gru.json",
+                           "--data", log_csv), "weights/gru.json: given twice")
+    assert_clean_error(run("hil", "--simulate-device", "--seconds", 0.5), "--seconds 0.5",
+                       "ramp")
+    assert not any(tmp_path.iterdir())
+
+
+def test_too_many_folds_are_refused_before_training(log_csv, tmp_path):
+    lines = log_csv.read_text().splitlines()
+    small = tmp_path / "small.csv"
+    small.write_text("\n".join(lines[:61]) + "\n")  # 60 samples: 8 folds leave 6 per block
+    assert_clean_error(run("train", "--model", "fc", "--data", small, "--folds", 8,
+                           "--rollout-fresh-steps", 0, "--rollout-held-steps", 0,
+                           "--out", tmp_path / "w.json"), "small.csv", "--folds 8", "10")
+    every = run("train-all", "--repeats", 1, "--folds", 5000, "--out-dir", tmp_path)
+    last = every.stderr.strip().splitlines()[-1]  # after collect's progress lines, no training
+    assert every.returncode == 2 and "Traceback" not in every.stderr and "epoch" not in every.stderr
+    assert last.startswith("nlsoft-min: error: the collected data (fc): --folds 5000"), last
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["small.csv"]
+
+
+def test_a_twin_driven_out_of_its_working_range_is_reported():
+    assert_clean_error(run("track", "--plant", "stiffness_scale=1e6", "--seconds", 2),
+                       "diverged", "stiffness_scale=1000000.0")

@@ -82,6 +82,12 @@ def csv_text(rows=3, header=HEADER, row=ROW):
     return "\n".join([header] + [row] * rows) + "\n"
 
 
+def blank_line_after(text, line):
+    """text with an empty line inserted after 1-based file ``line``."""
+    lines = text.splitlines()
+    return "\n".join(lines[:line] + [""] + lines[line:]) + "\n"
+
+
 def replace_cell(text, line, column, value):
     """text with the cell of 1-based file ``line`` and column name ``column`` replaced."""
     lines = text.splitlines()
@@ -113,6 +119,11 @@ CSV_CASES = {
     "empty file": ("", ["empty"]),
     "header only": (HEADER + "\n", ["no data rows"]),
     "one row": (csv_text(rows=1), ["only 1 data row"]),
+    "raw ADC counts": (replace_cell(csv_text(), 3, "l3", "4095"),
+                       ["line 3", "'l3'", "4095", "outside [-0.05, 1.05]", "normalise"]),
+    "negative sensor": (replace_cell(csv_text(), 4, "l0", "-0.5"), ["line 4", "'l0'"]),
+    "sensor after a blank line": (blank_line_after(replace_cell(csv_text(), 4, "l0", "7"), 2),
+                                  ["line 5", "'l0'"]),
 }
 
 
@@ -179,6 +190,8 @@ NPZ_CASES = {
     "t nan": ({**npz_arrays(), "t": np.array([0, 1, np.inf, 3, 4.0])}, ["row 2", "'t'"]),
     "one row": (npz_arrays(T=1), ["only 1 data row"]),
     "no rows": (npz_arrays(T=0), ["no data rows"]),
+    "raw ADC counts": ({**npz_arrays(), "l": np.full((5, 11), 2048.0)},
+                       ["row 0 (0-based)", "'l0'", "2048", "normalise"]),
 }
 
 

@@ -162,7 +162,7 @@ def test_the_path_fits_every_shipped_model():
     (["--weights", "nosuch"], ["--weights nosuch: no such weights file", "fc, gru, lstm"]),
     (["--path", "circle"], ["unknown path 'circle'", "eight"]),
     (["--neutral-mm", 0, 0, 0], ["neutral point leaves the model's workspace", "--neutral-mm"]),
-    (["--seconds", 0], ["path 'eight'", "seconds=0.0"]),
+    (["--seconds", 0], ["--seconds 0", "positive"]),
     (["--u0-deg", "nan", 0], ["--u0-deg"]),
 ])
 def test_bad_input_is_one_error_line(tmp_path, args, fragments):

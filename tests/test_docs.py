@@ -7,6 +7,7 @@ times, in benchmarks/docs_commands.py, which runs them; those talking to a board
 (``--port`` without ``--dry-run``) are run by hand on the rig."""
 
 import importlib.util
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +33,16 @@ def test_the_walkthrough_prints_what_the_page_shows():
     shown = [line for block in docs_commands.fenced_blocks(
         (ROOT / "docs" / "walkthrough.md").read_text(), "text") for line in block]
     assert done.stdout.splitlines() == shown
+
+
+def test_the_bring_your_own_plant_loop_prints_what_the_page_shows():
+    """docs/controller.md's loop, run as shown from the repository's root."""
+    text = (ROOT / "docs" / "controller.md").read_text()
+    loop = "\n".join(docs_commands.fenced_blocks(text, "python")[0])
+    shown = re.search(r"It prints `([^`]+)`", text).group(1)
+    done = subprocess.run([sys.executable, "-c", loop], cwd=ROOT, capture_output=True,
+                          text=True, check=True, timeout=120)
+    assert done.stdout.strip() == shown
 
 
 @pytest.mark.parametrize("where, command",

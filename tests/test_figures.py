@@ -1,5 +1,5 @@
 """Figures (figures.py): each writes a PNG atomically; matplotlib stays optional
-(the file is skipped without it: pip install 'nlsoft-min[plot]')."""
+(the file is skipped without it: pip install -e ".[plot]")."""
 
 import sys
 from pathlib import Path
