@@ -1,5 +1,5 @@
 """Figures (figures.py): each writes a PNG atomically; matplotlib stays optional
-(the file is skipped without it: pip install -e ".[plot]")."""
+(the test extra installs it; the file is skipped without it: pip install -e ".[plot]")."""
 
 import sys
 from pathlib import Path
@@ -110,7 +110,7 @@ def test_predictions_rejects_a_dataset_too_short(gru, twin_dataset, tmp_path):
 
 def test_pyplot_without_matplotlib_raises_input_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # makes `import matplotlib` fail
-    with pytest.raises(InputError, match=r"pip install 'nlsoft-min\[plot\]'"):
+    with pytest.raises(InputError, match=r'pip install -e "\.\[plot\]"'):
         figures._pyplot()
 
 
