@@ -42,7 +42,14 @@ from nlsoft_min.derivatives import MODES
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import LOAD_G, run_path
 from nlsoft_min.files import atomic_open
-from nlsoft_min.model import load_model, model_from_dict, model_to_dict
+from nlsoft_min.model import (
+    M_INPUTS,
+    N_OUTPUTS,
+    W_SENSORS,
+    load_model,
+    model_from_dict,
+    model_to_dict,
+)
 from nlsoft_min.plant import DT_S
 from nlsoft_min.trajectories import Y0_PER_Y2, eight
 from nlsoft_min.trajectories import Path as RefPath
@@ -150,10 +157,33 @@ def read(path) -> dict:
         raise InputError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise InputError(f"{path}: not an nlsoft-min golden file (no \"format\": \"{FORMAT}\")")
-    for key in ("config", "weights", "u0_rad", "y0_mm", "reference_mm", "sensors", "u_rad",
-                "y_hat_mm"):
+    for key in ("model", "mode", "config", "weights", "u0_rad", "y0_mm", "reference_mm",
+                "sensors", "u_rad", "y_hat_mm"):
         if key not in doc:
             raise InputError(f"{path}: missing key '{key}'")
+    config = doc["config"]
+    if not isinstance(config, dict) or set(config) != set(CONFIG_KEYS):
+        raise InputError(f"{path}: config must hold exactly {', '.join(CONFIG_KEYS)}")
+    try:
+        ControllerConfig(**settings(config))
+    except (InputError, TypeError, ValueError) as e:
+        raise InputError(f"{path}: config: {e}") from None
+    model_from_dict(doc["weights"], f"{path}: weights")
+    T = len(doc["sensors"]) if isinstance(doc["sensors"], list) else 0
+    if T == 0:
+        raise InputError(f"{path}: 'sensors' must be a list of the recorded steps")
+    shapes = {"u0_rad": (M_INPUTS,), "y0_mm": (N_OUTPUTS,), "sensors": (T, W_SENSORS),
+              "reference_mm": (T, N_OUTPUTS), "u_rad": (T, M_INPUTS), "y_hat_mm": (T, N_OUTPUTS)}
+    for key, shape in shapes.items():
+        try:
+            a = np.array(doc[key], dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"{path}: '{key}' is not an array of numbers") from None
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise InputError(f"{path}: '{key}' has shape {a.shape}, expected {shape} of "
+                             "finite numbers")
+    if doc.get("steps", T) != T:
+        raise InputError(f"{path}: {T} recorded steps, but 'steps' says {doc['steps']}")
     return doc
 
 
@@ -301,6 +331,10 @@ def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: boo
     unknown = sorted(set(runtimes) - set(RUNTIMES))
     if unknown:
         raise InputError(f"unknown runtime {unknown[0]!r}: choose from {', '.join(RUNTIMES)}")
+    names = [f.name for f in files]
+    for f in files:  # the report keys its episodes by file name
+        if names.count(f.name) > 1:
+            raise InputError(f"{f}: another golden file given has the name {f.name}")
     docs = {f.name: read(f) for f in files}
     episodes = {name: {"model": d["model"], "mode": d["mode"],
                        "steps": len(d["sensors"][:steps]), "max_abs_du_rad": {}}

@@ -116,3 +116,48 @@ def test_golden_command_errors(args, message):
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"nlsoft-min: error: {message}"), lines
+
+
+def _broken(doc, case):
+    """A copy of the recording ``doc`` broken the way ``case`` names."""
+    doc = json.loads(json.dumps(doc))
+    if case == "no model":
+        del doc["model"]
+    elif case == "unknown setting":
+        doc["config"]["foo"] = 1
+    elif case == "short commands":
+        doc["u_rad"] = doc["u_rad"][:-1]
+    elif case == "short sensor rows":
+        doc["sensors"] = [row[:5] for row in doc["sensors"]]
+    elif case == "text":
+        doc["sensors"] = "abc"
+    elif case == "cut down":
+        for key in ("sensors", "reference_mm", "u_rad", "y_hat_mm"):
+            doc[key] = doc[key][:5]
+    elif case == "bad weights":
+        doc["weights"]["n_params"] += 1
+    return doc
+
+
+@pytest.mark.parametrize("case, message", [
+    ("no model", "missing key 'model'"),
+    ("unknown setting", "config must hold exactly N, N1"),
+    ("short commands", "'u_rad' has shape (370, 2), expected (371, 2)"),
+    ("short sensor rows", "'sensors' has shape (371, 5), expected (371, 11)"),
+    ("text", "'sensors' must be a list"),
+    ("cut down", "5 recorded steps, but 'steps' says 371"),
+    ("bad weights", "b.json: weights"),
+])
+def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):
+    path = tmp_path / "b.json"
+    path.write_text(json.dumps(_broken(docs["gru_chain.json"], case)))
+    done = cli("golden", "verify", str(path), "--runtimes", "nlsoft_min", "--steps", "3")
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert message in done.stderr, done.stderr
+
+
+def test_two_golden_files_of_one_name_are_refused(tmp_path):
+    copy = tmp_path / FILES[0].name
+    copy.write_text(FILES[0].read_text())
+    done = cli("golden", "verify", str(copy), str(FILES[0]), "--runtimes", "nlsoft_min")
+    assert done.returncode == 2 and "another golden file given has the name" in done.stderr
