@@ -23,7 +23,8 @@ MODE = "run"
 
 # ------------------------------------------------------------------------ files on the flash
 WEIGHTS_FILE = "weights/gru.json"  # model weights (nlsoft-min deploy --weights sets this line)
-PATH_FILE = "path.json"  # reference path written by nlsoft-min deploy (dt_s, u0, y0, points)
+PATH_FILE = "path.json"  # reference path written by nlsoft-min deploy (dt_s, u0, y0; points
+# in the file it names, path.f32)
 CALIBRATION_FILE = "calibration.json"  # per-channel sensor maxima, written by App.calibrate
 
 # ------------------------------------------------------------------------ controller

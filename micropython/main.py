@@ -54,34 +54,59 @@ class SetupError(Exception):
     """A file on the flash is missing or wrong, or calibration failed; one-line message."""
 
 
+class PackedPoints:
+    """``points[i]``: value i of the little-endian floats in ``data`` (bytes), read in place:
+    code "f" (float32, path.f32) or "d" (float64, HIL's REFERENCE upload)."""
+
+    def __init__(self, data, code):
+        self.data, self.format, self.size = data, "<" + code, struct.calcsize(code)
+
+    def __getitem__(self, i):
+        return struct.unpack_from(self.format, self.data, self.size * i)[0]
+
+
 class ReferencePath:
-    """The reference path of path.json (written by ``nlsoft-min deploy``):
+    """The reference path written by ``nlsoft-min deploy``: path.json
 
         {"name": str, "dt_s": 1/120 [s], "u0_rad": (m,) start pose [rad],
-         "y0_mm": (n,) position at rest at the start pose [mm], "points_mm": (T, 3) [mm]}
+         "y0_mm": (n,) position at rest at the start pose [mm], "n_points": T,
+         "points_file": "path.f32"}
+
+    and its points (T, 3) [mm] in points_file as little-endian float32, read into one
+    bytes object: 12 bytes a point (28.8 kB for the 20 s Eight). As JSON lists of lists,
+    json.load allocated 208,864 bytes for them under MicroPython (the 1.27 WebAssembly
+    build), nearly all of it held (2,400 lists and 7,200 boxed floats): twice the heap of
+    an ESP32 without PSRAM.
 
     Sample k of the loop uses points k+1 .. k+N (``window``), so T - 1 steps run; past the
-    end the last point repeats (as nlsoft_min.trajectories.Path.window). The points are
-    kept as float32 in one array (T*3,) to spare the ESP32's RAM.
+    end the last point repeats (as nlsoft_min.trajectories.Path.window).
     """
 
-    def __init__(self, doc, file, rate_hz, N):
+    def __init__(self, doc, file, rate_hz, N, storage):
         try:
-            name, dt_s = doc["name"], float(doc["dt_s"])
-            u0, y0, pts = doc["u0_rad"], doc["y0_mm"], doc["points_mm"]
+            name, dt_s, T = doc["name"], float(doc["dt_s"]), int(doc["n_points"])
+            u0, y0, points_file = doc["u0_rad"], doc["y0_mm"], str(doc["points_file"])
         except (KeyError, TypeError, ValueError):
-            raise SetupError(f"{file}: needs name, dt_s, u0_rad, y0_mm and points_mm") from None
+            raise SetupError(f"{file}: needs name, dt_s, u0_rad, y0_mm, n_points and "
+                             "points_file") from None
         if abs(dt_s * rate_hz - 1.0) > 1e-6:
             raise SetupError(f"{file}: dt_s {dt_s!r} does not match RATE_HZ {rate_hz!r}")
         self.u0_rad = _finite(u0, 2, file, "u0_rad")  # (m,)
         self.y0_mm = _finite(y0, 3, file, "y0_mm")  # (n,)
-        if not isinstance(pts, list) or len(pts) < 2:
-            raise SetupError(f"{file}: points_mm must be a list of at least 2 points")
-        self.points = array("f")  # (T*3,) [mm]
-        for i, p in enumerate(pts):
-            self.points.extend(_finite(p, 3, file, f"points_mm[{i}]"))
+        try:
+            data = storage.read_bytes(points_file)
+        except OSError:
+            raise SetupError(f"{points_file}: missing on the flash (run nlsoft-min "
+                             "deploy)") from None
+        if T < 2 or len(data) != 12 * T:
+            raise SetupError(f"{points_file}: {len(data)} bytes, expected n_points = {T} >= 2 "
+                             "points of 3 float32")
+        self.points = PackedPoints(data, "f")  # (T*3,) [mm]
+        for i in range(3 * T):
+            if not math.isfinite(self.points[i]):
+                raise SetupError(f"{points_file}: point {i // 3} is not finite")
         self.name = name
-        self.n_points = len(pts)  # T
+        self.n_points = T
         self.steps = self.n_points - 1
         self.rows = [[0.0, 0.0, 0.0] for _ in range(N)]  # (N, 3) buffer of ``window``
 
@@ -141,7 +166,7 @@ class App:
         model = load_model(storage.path(cfg.WEIGHTS_FILE))
         self.ctl = Controller(model, ControllerConfig(**cfg.CONTROLLER))
         self.path = ReferencePath(_read(storage, cfg.PATH_FILE), cfg.PATH_FILE, cfg.RATE_HZ,
-                                  self.ctl.config.N)
+                                  self.ctl.config.N, storage)
         gc.collect()  # the parsed JSON of the path is garbage now
         self.max_raw = None  # (w,) calibration maxima [raw units], None until calibrated
         if storage.exists(cfg.CALIBRATION_FILE):
@@ -342,15 +367,6 @@ def _maxima(values, w, file):
 
 
 # ------------------------------------------------------------------------ HIL mode
-class Float64Points:
-    """``points[i]``: float i of little-endian float64 values in ``data`` (bytes), read in
-    place, so a REFERENCE upload serves ReferencePath.window without a copy."""
-
-    def __init__(self, data):
-        self.data = data
-
-    def __getitem__(self, i):
-        return struct.unpack_from("<d", self.data, 8 * i)[0]
 
 
 class UploadedPath(ReferencePath):
@@ -358,7 +374,7 @@ class UploadedPath(ReferencePath):
     board's references are the host's bit for bit (on a float32 board, rounded once)."""
 
     def __init__(self, data, N):  # not ReferencePath's: no path.json to parse
-        self.points = Float64Points(data)  # (T*3,) [mm]
+        self.points = PackedPoints(data, "d")  # (T*3,) [mm]
         self.name = "uploaded"
         self.n_points = len(data) // 24  # T: 3 float64 a point
         self.steps = self.n_points - 1

@@ -226,7 +226,7 @@ class Watchdog:
 
 
 class Storage:
-    """JSON files on the flash, relative to ``root`` (the board's current folder: "")."""
+    """Files on the flash, relative to ``root`` (the board's current folder: "")."""
 
     def __init__(self, root=""):
         self.root = root
@@ -248,6 +248,10 @@ class Storage:
 
         with open(self.path(name)) as f:
             return json.load(f)
+
+    def read_bytes(self, name):
+        with open(self.path(name), "rb") as f:
+            return f.read()
 
     def write_json(self, name, doc):
         """Write through a temporary file, so a reset mid-write keeps the old file."""

@@ -6,10 +6,12 @@ The board's file system after a deploy:
     :config.py                micropython/config.py with its WEIGHTS_FILE line set
     :nlsoft/*.py              micropython/nlsoft/ (``--mpy``: *.mpy from mpy-cross)
     :weights/NAME.json        the chosen weights file
-    :path.json                the reference path, trajectories.make(name, neutral)
+    :path.json :path.f32      the reference path, trajectories.make(name, neutral)
 
 path.json holds dt_s [s], u0_rad (2,) the start pose, y0_mm (3,) the neutral point (the
-end effector's position at rest at u0) and points_mm (T, 3). The neutral point is the
+end effector's position at rest at u0), n_points T and points_file; path.f32 the points
+(T, 3) [mm] as little-endian float32, which the board keeps packed (12 bytes a point;
+as JSON lists json.load allocated 87, main.ReferencePath). The neutral point is the
 twin's unless ``--neutral-mm`` gives the one measured on the rig; the twin's is found as
 in experiments.run_path (``experiments.settle``, seed 0). Every point must lie in the
 model's output range, where the controller accepts references (controller.Controller.step).
@@ -35,10 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
+from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import settle
 from nlsoft_min.model import ARCHITECTURES, load_model
-from nlsoft_min.plant import PlantParams, SoftActuator
+from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
 from nlsoft_min.trajectories import make
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
@@ -52,6 +55,10 @@ WEIGHTS_LINE = re.compile(r"^WEIGHTS_FILE = .*$", re.MULTILINE)
 MPREMOTE_HELP = 'mpremote is not installed: pip install -e ".[deploy]"'
 MPY_CROSS_HELP = 'mpy-cross is not installed: pip install -e ".[deploy]"'
 TWIN_SEED = 0  # noise seed of the twin whose neutral point path.json uses by default
+POINTS_FILE = "path.f32"  # the path's points on the board
+# The most points a deployed path may have: 40 s at 120 Hz, 57.6 kB as float32, about half
+# the heap of an ESP32 without PSRAM (docs/esp32.md).
+MAX_PATH_POINTS = 4800
 
 
 @dataclass
@@ -59,7 +66,7 @@ class Plan:
     """What a deploy writes and runs.
 
     files     [(board path, what it is)] in copy order
-    staged    {path relative to the stage folder: text or source Path}
+    staged    {path relative to the stage folder: text, bytes or source Path}
     compile   mpy-cross command lines (``--mpy``), run before the copies
     commands  mpremote command lines, in order
     optional  indices into ``commands`` whose failure is fine (removing a missing folder)
@@ -91,6 +98,9 @@ def weights_file(name: str) -> Path:
 def path_doc(model, name, neutral_mm, u0_rad, seconds=None, neutral_from="twin") -> dict:
     """path.json's content (main.ReferencePath): the path ``name`` around neutral_mm (3,)
     [mm], started at u0_rad (2,) [rad]; InputError if it leaves the model's output range."""
+    if seconds is not None and seconds > MAX_PATH_POINTS * DT_S:  # before building it
+        raise InputError(f"--seconds {seconds:g}: the board takes paths of up to "
+                         f"{MAX_PATH_POINTS * DT_S:g} s ({MAX_PATH_POINTS} points)")
     try:
         path = make(name, neutral_mm, seconds)
     except InputError:  # an unknown name or a bad CSV file, already one line
@@ -98,16 +108,30 @@ def path_doc(model, name, neutral_mm, u0_rad, seconds=None, neutral_from="twin")
     except ValueError as e:  # a bad neutral point or length
         raise InputError(f"path {name!r}: {e}") from None
     lo, hi = model.y_offset - model.y_scale, model.y_offset + model.y_scale  # (3,) [mm]
+    hint = "--neutral-mm" if neutral_from.startswith("measured") else "--u0-deg and --path"
     for what, y in (("neutral point", np.asarray(neutral_mm, float)[None, :]),
                     (f"path {name!r}", path.positions_mm)):
         out = np.flatnonzero(np.any((y < lo) | (y > hi), axis=1))
         if out.size:
             raise InputError(f"{what} leaves the model's workspace at {y[out[0]].round(2)} "
                              f"mm (range {lo.round(2)} .. {hi.round(2)} mm): the controller "
-                             "would refuse it; check --neutral-mm")
+                             f"would refuse it; check {hint}")
+    T = len(path.positions_mm)
+    if not 2 <= T <= MAX_PATH_POINTS:
+        raise InputError(f"path {name!r}: {T} points; the board takes 2 to {MAX_PATH_POINTS} "
+                         f"({MAX_PATH_POINTS * path.dt_s:g} s): check --seconds or the file's t")
     return {"name": path.name, "dt_s": path.dt_s, "u0_rad": [float(v) for v in u0_rad],
             "y0_mm": [float(v) for v in neutral_mm], "neutral_from": neutral_from,
-            "points_mm": [[round(float(v), 4) for v in row] for row in path.positions_mm]}
+            "n_points": T, "points_file": POINTS_FILE,
+            "points_mm": path.positions_mm.tolist()}
+
+
+def board_path_files(doc) -> dict:
+    """{board file: content} of a path_doc: path.json (text, without the points) and its
+    points_file (bytes, (T, 3) little-endian float32), as main.ReferencePath reads them."""
+    meta = {key: value for key, value in doc.items() if key != "points_mm"}
+    points = np.ascontiguousarray(doc["points_mm"], dtype="<f4").tobytes()  # (T*3,) [mm]
+    return {"path.json": json.dumps(meta) + "\n", doc["points_file"]: points}
 
 
 def config_text(board_weights: str) -> str:
@@ -134,6 +158,14 @@ def plan(port, weights="gru", path="eight", neutral_mm=None, u0_deg=None, second
     u0_rad = np.deg2rad(np.asarray(U0_DEG if u0_deg is None else u0_deg, float))
     if u0_rad.shape != (2,) or not np.all(np.isfinite(u0_rad)):
         raise InputError(f"--u0-deg {u0_deg}: expected 2 finite angles [deg]")
+    limits = ControllerConfig()  # the board runs the default limits (config.CONTROLLER)
+    if np.any(u0_rad < limits.u_min_rad) or np.any(u0_rad > limits.u_max_rad):
+        raise InputError(f"--u0-deg {' '.join(f'{v:g}' for v in np.rad2deg(u0_rad))}: outside "
+                         f"the command range {np.rad2deg(limits.u_min_rad).round(1).tolist()} .. "
+                         f"{np.rad2deg(limits.u_max_rad).round(1).tolist()} deg")
+    if model.carry_state:
+        raise InputError(f"{source}: a carry_state model, which the board's controller does "
+                         "not support yet")
     if neutral_mm is None:
         neutral, neutral_from = twin_neutral_mm(u0_rad), f"twin (seed {TWIN_SEED})"
     else:
@@ -152,12 +184,13 @@ def plan(port, weights="gru", path="eight", neutral_mm=None, u0_deg=None, second
             p.staged[name] = m
     p.files.append((f":{board_weights}", str(source)))
     p.staged[board_weights] = source
-    text = {"config.py": config_text(board_weights), "path.json": json.dumps(doc) + "\n"}
+    text = {"config.py": config_text(board_weights), **board_path_files(doc)}
     described = {"config.py": f"{MICROPYTHON_DIR / 'config.py'} (WEIGHTS_FILE = "
                               f"{json.dumps(board_weights)})",
-                 "path.json": f"{doc['name']}, {len(doc['points_mm'])} points, neutral "
-                              f"{np.round(neutral, 3).tolist()} mm from the {neutral_from}"}
-    for name in ("path.json",) + APP_FILES:
+                 "path.json": f"{doc['name']}, {doc['n_points']} points, neutral "
+                              f"{np.round(neutral, 3).tolist()} mm from the {neutral_from}",
+                 POINTS_FILE: f"its points, {len(text[POINTS_FILE])} bytes of float32"}
+    for name in ("path.json", POINTS_FILE) + APP_FILES:
         p.files.append((f":{name}", described.get(name, str(MICROPYTHON_DIR / name))))
         p.staged[name] = text.get(name, MICROPYTHON_DIR / name)
 
@@ -169,7 +202,7 @@ def plan(port, weights="gru", path="eight", neutral_mm=None, u0_deg=None, second
         mpremote("rm", "-r", ":nlsoft")
     mpremote("cp", "-r", str(stage / "nlsoft"), ":")
     mpremote("cp", "-r", str(stage / "weights"), ":")
-    for name in ("path.json",) + APP_FILES:
+    for name in ("path.json", POINTS_FILE) + APP_FILES:
         mpremote("cp", str(stage / name), f":{name}")
     return p
 
@@ -196,6 +229,8 @@ def write_stage(p: Plan) -> None:
         target.parent.mkdir(parents=True, exist_ok=True)
         if isinstance(content, Path):
             shutil.copyfile(content, target)
+        elif isinstance(content, bytes):
+            target.write_bytes(content)
         else:
             target.write_text(content)
     (p.stage / "nlsoft").mkdir(exist_ok=True)

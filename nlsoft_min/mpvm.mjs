@@ -1,6 +1,6 @@
 // Runs MicroPython code in the official WebAssembly build (npm:
 // @micropython/micropython-webassembly-pyscript) for nlsoft_min/mpvm.py.
-// argv[2]: path of the package's micropython.mjs. stdin: JSON {files: {path: text},
+// argv[2]: path of the package's micropython.mjs. stdin: JSON {files: {path: text or {base64}},
 // cwd, code, heap_bytes}. The program's print() goes to stdout; an uncaught Python
 // exception goes to stderr with its traceback and the exit status is 1.
 import { readFileSync } from "node:fs";
@@ -20,7 +20,8 @@ for (const [path, text] of Object.entries(job.files)) {
     dir += "/" + part;
     if (!mp.FS.analyzePath(dir).exists) mp.FS.mkdir(dir);
   }
-  mp.FS.writeFile(path, text);
+  // a file's bytes arrive as {base64}, its text as a string
+  mp.FS.writeFile(path, typeof text === "string" ? text : Buffer.from(text.base64, "base64"));
 }
 try {
   mp.runPython(`import os, sys\nos.chdir(${JSON.stringify(job.cwd)})\nsys.path.insert(0, ${JSON.stringify(job.cwd)})\n`);

@@ -13,6 +13,7 @@ Node.js and npm and runs ``npm ci`` in the repository.
 
 from __future__ import annotations
 
+import base64
 import json
 import shutil
 import subprocess
@@ -78,9 +79,10 @@ def board_files(folder, prefix="/board") -> dict:
 
 def run(code: str, files: dict | None = None, cwd: str = "/board",
         heap_bytes: int = HEAP_BYTES, timeout_s: float = 600.0) -> str:
-    """Run ``code`` under MicroPython with ``files`` ({path: text}) on its file system;
+    """Run ``code`` under MicroPython with ``files`` ({path: text or bytes}) on its file system;
     return what it printed. Raises MicroPythonError with the traceback if it raised."""
-    files = dict(files or {})
+    files = {path: {"base64": base64.b64encode(content).decode("ascii")}
+             if isinstance(content, bytes) else content for path, content in (files or {}).items()}
     files.setdefault(cwd.rstrip("/") + "/.keep", "")
     job = json.dumps({"files": files, "cwd": cwd, "code": code, "heap_bytes": heap_bytes})
     done = subprocess.run([node(), str(RUNNER), str(package_module())], input=job,

@@ -65,6 +65,7 @@ def expected_text(stage, weights="gru", n_points=2400, neutral=None, mpy=False):
     lines += [f"  :weights/{weights}.json <- {ROOT / 'weights' / f'{weights}.json'}",
               f"  :path.json <- eight, {n_points} points, neutral "
               f"{np.round(neutral, 3).tolist()} mm from the twin (seed 0)",
+              f"  :path.f32 <- its points, {12 * n_points} bytes of float32",
               f"  :rig.py <- {MICRO / 'rig.py'}",
               f"  :config.py <- {MICRO / 'config.py'} (WEIGHTS_FILE = \"weights/{weights}.json\")",
               f"  :main.py <- {MICRO / 'main.py'}",
@@ -76,7 +77,7 @@ def expected_text(stage, weights="gru", n_points=2400, neutral=None, mpy=False):
     lines += [f"mpremote connect {PORT} fs cp -r {stage}/nlsoft :",
               f"mpremote connect {PORT} fs cp -r {stage}/weights :"]
     lines += [f"mpremote connect {PORT} fs cp {stage}/{name} :{name}"
-              for name in ("path.json", "rig.py", "config.py", "main.py")]
+              for name in ("path.json", "path.f32", "rig.py", "config.py", "main.py")]
     return "\n".join(lines) + "\n"
 
 
@@ -139,8 +140,10 @@ def test_deploy_stages_the_board_files_and_runs_every_command(tmp_path):
     assert doc["name"] == "eight" and doc["dt_s"] == DT_S
     assert np.allclose(doc["u0_rad"], PlantParams().u_start_rad, atol=0, rtol=1e-15)
     assert np.array_equal(doc["y0_mm"], neutral)
-    diff = np.max(np.abs(np.asarray(doc["points_mm"]) - path.positions_mm))
-    assert diff <= 5e-5, f"max_diff {diff} mm"  # 4 decimals
+    assert doc["n_points"] == len(path.positions_mm) and "points_mm" not in doc
+    points = np.frombuffer((stage / doc["points_file"]).read_bytes(), "<f4").reshape(-1, 3)
+    diff = np.max(np.abs(points - path.positions_mm))
+    assert diff <= 4e-6, f"max_diff {diff} mm"  # float32, points of < 32 mm
     again = run("--port", PORT, "--stage", stage, "--weights", "fc", path_env=str(bin_dir),
                 log=log)
     assert again.returncode == 0, again.stderr  # an earlier deploy's stage is cleared
@@ -164,11 +167,23 @@ def test_the_path_fits_every_shipped_model():
     (["--neutral-mm", 0, 0, 0], ["neutral point leaves the model's workspace", "--neutral-mm"]),
     (["--seconds", 0], ["--seconds 0", "positive"]),
     (["--u0-deg", "nan", 0], ["--u0-deg"]),
+    (["--seconds", 0.001], ["path 'eight': 1 points", "2 to 4800 (40 s)"]),
+    (["--seconds", 41], ["--seconds 41", "up to 40 s (4800 points)"]),
+    (["--seconds", 1e9], ["--seconds 1e+09", "up to 40 s"]),
+    (["--u0-deg", 1000, 0], ["--u0-deg 1000 0: outside the command range", "-100.0"]),
 ])
 def test_bad_input_is_one_error_line(tmp_path, args, fragments):
     result = run("--port", PORT, "--dry-run", "--stage", tmp_path / "stage", *args)
     assert_clean_error(result, *fragments)
     assert not (tmp_path / "stage").exists()
+
+
+def test_a_carry_state_model_is_refused(tmp_path):
+    weights = tmp_path / "cs.json"
+    weights.write_text(json.dumps({**json.loads((ROOT / "weights" / "fc.json").read_text()),
+                                   "carry_state": True}))
+    result = run("--port", PORT, "--dry-run", "--weights", weights)
+    assert_clean_error(result, "cs.json: a carry_state model")
 
 
 def test_missing_tools_are_named_with_the_install_command(tmp_path):

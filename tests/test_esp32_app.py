@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import write_board_file
 
 from nlsoft_min import deploy, mpvm
 from nlsoft_min.controller import Controller, ControllerConfig
@@ -41,10 +42,8 @@ def board(request, tmp_path):
             out = mpvm.run(code, files, cwd="/board", timeout_s=300)
         else:
             root = tmp_path / "board"
-            for path, text in files.items():
-                target = root / path.removeprefix("/board/")
-                target.parent.mkdir(parents=True, exist_ok=True)
-                target.write_text(text)
+            for path, content in files.items():
+                write_board_file(root / path.removeprefix("/board/"), content)
             done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True,
                                   text=True, timeout=300)
             assert done.returncode == 0, done.stderr
@@ -59,7 +58,8 @@ def board_files(weights="fc", path=None, max_raw=None):
     files["/board/fakes.py"] = FAKES.read_text()
     files[f"/board/weights/{weights}.json"] = (ROOT / "weights" / f"{weights}.json").read_text()
     if path is not None:
-        files["/board/path.json"] = json.dumps(path)
+        files.update({f"/board/{name}": content
+                      for name, content in deploy.board_path_files(path).items()})
     if max_raw is not None:
         files["/board/calibration.json"] = json.dumps({"max_raw": max_raw})
     return files
@@ -400,13 +400,19 @@ rec.dump(reason=reason, k=app.k, stopped=app.stopped)
 
 @pytest.mark.parametrize("change, message", [
     ({"dt_s": 0.01}, "path.json: dt_s 0.01 does not match RATE_HZ 120"),
-    ({"points_mm": [[1.0, 2.0, "x"], [1.0, 2.0, 3.0]]},
-     "path.json: points_mm[0] must be 3 finite numbers"),
+    ({"points_mm": [[1.0, 2.0, float("nan")]] * 5}, "path.f32: point 0 is not finite"),
+    ({"n_points": 6}, "path.f32: 60 bytes, expected n_points = 6 >= 2 points of 3 float32"),
+    ({"n_points": "many"}, "path.json: needs name, dt_s, u0_rad, y0_mm, n_points and "
+                           "points_file"),
+    ({"points_file": "gone.f32"}, "gone.f32: missing on the flash (run nlsoft-min deploy)"),
     ({"u0_rad": [0.0]}, "path.json: u0_rad must be 2 finite numbers"),
     (None, "path.json: missing on the flash (run nlsoft-min deploy)"),
 ])
 def test_a_bad_path_file_is_refused(board, change, message):
     path = None if change is None else dict(eight_path("fc", 5), **change)
+    files = board_files("fc", path)
+    if change and "points_file" in change:  # path.json names a file that is not there
+        del files[f"/board/{change['points_file']}"]
     out = board("""
 import json, fakes, main
 cfg = fakes.settings(WEIGHTS_FILE="weights/fc.json")
@@ -418,7 +424,7 @@ try:
 except main.SetupError as e:
     error = str(e)
 print(json.dumps({"error": error, "packets": rec.packets}))
-""", board_files("fc", path))
+""", files)
     assert out == {"error": message, "packets": []}
 
 

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from helpers import write_board_file
 from test_esp32_app import (
     ADC_FULL,
     FAKE_MACHINE,
@@ -36,7 +37,7 @@ from test_esp32_app import (
     twin_sensor_counts,
 )
 
-from nlsoft_min import cli, data, hil, link, mpvm
+from nlsoft_min import cli, data, deploy, hil, link, mpvm
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.experiments import rmse_mm, run_path
 from nlsoft_min.model import load_model
@@ -547,11 +548,10 @@ def test_log_records_a_streaming_board_in_the_format_train_reads(tmp_path):
                 "START_SETTLE_S": 0.05, "TELEMETRY_EVERY": 1000}
     files = mpvm.board_files(MICRO, prefix="")
     files.update({"fakes.py": FAKES.read_text(), "weights/fc.json": FC.read_text(),
-                  "path.json": json.dumps(path),
+                  **deploy.board_path_files(path),
                   "calibration.json": json.dumps({"max_raw": [ADC_FULL] * 11})})
-    for name, text in files.items():
-        (tmp_path / "board" / name.lstrip("/")).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / "board" / name.lstrip("/")).write_text(text)
+    for name, content in files.items():
+        write_board_file(tmp_path / "board" / name.lstrip("/"), content)
     out = tmp_path / "log.csv"
     relay = hil.PtyBridge()
     try:
