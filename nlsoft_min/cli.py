@@ -577,7 +577,8 @@ def cmd_hil(args) -> int:
                                    ("--json", args.json, (".json",))):
         if path and path != "-":
             _check_out(option, path, suffixes)
-    doc, result = hil.hil(args.port, args.simulate_device, args.weights, args.path,
+    weights = deploy.weights_file(args.weights)  # fc, gru, lstm or a file, as for deploy
+    doc, result = hil.hil(args.port, args.simulate_device, weights, args.path,
                           args.seconds, args.seed, _config(args), args.rate, log=_log)
     if args.csv:
         _write_text(args.csv, run_csv(result))
@@ -756,7 +757,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", help="the board's link port (config.LINK_UART), e.g. /dev/ttyUSB1")
     p.add_argument("--simulate-device", action="store_true",
                    help="run the board's code under CPython behind a pty pair instead")
-    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"), help="uploaded to the board")
+    p.add_argument("--weights", default="gru", help="fc, gru, lstm or FILE.json, uploaded to the "
+                   "board")
     p.add_argument("--path", default="eight", help="eight, pringle, line, point or FILE.csv")
     p.add_argument("--seconds", type=float, default=None, help="path length (default: its own)")
     p.add_argument("--rate", type=float, default=120.0,

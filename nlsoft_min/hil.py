@@ -58,6 +58,12 @@ REQUEST_TRIES = 30  # sends of a control frame before the board counts as gone
 REOPEN_S = 0.1  # [s] between attempts to reopen a port that failed
 READY_S = 30.0  # [s] for the simulated device to start (imports numpy, loads nothing yet)
 LOG_IDLE_S = 2.0  # [s] of silence after START that end a recording
+# The board's limits (micropython/config.py; tests/test_hil.py keeps them equal): it stops
+# after HIL_STOP_S = 0.5 s without sensors, so a paced run sends at least two frames in it;
+# it takes uploads of up to HIL_MAX_UPLOAD_BYTES; START carries N in one byte.
+MIN_RATE_HZ = 4.0
+BOARD_MAX_UPLOAD_BYTES = 131072
+BOARD_MAX_N = 255
 # The simulated device: micropython/main.py's HIL mode on the pty named by argv[1]. Ctrl-C
 # (SIGINT) is its safe stop, so it is made to raise KeyboardInterrupt even when started
 # from a background job, whose shell hands SIGINT down ignored.
@@ -376,6 +382,11 @@ def run(session: Session, weights_file, path_name="eight", seconds=None, seed=0,
     path = make(path_name, neutral, seconds)
     T = len(path.positions_mm) - 1
     check_scored(T, path.dt_s)  # before the board is sent anything
+    most = BOARD_MAX_UPLOAD_BYTES // 24  # points of 3 float64
+    if len(path.positions_mm) > most:
+        raise InputError(f"path {path.name!r}: {len(path.positions_mm)} points, more than the "
+                         f"{most} ({most * DT_S:.1f} s) the board takes in one upload: shorten "
+                         "--seconds")
     max_raw = plant.calibration_max[0]  # (w,) [counts]
     u_applied = np.asarray(params.u_start_rad, float)
     session.upload(link.WEIGHTS, Path(weights_file).read_bytes())
@@ -479,9 +490,20 @@ def hil(port_name, simulate_device, weights_file, path_name="eight", seconds=Non
     device (simulate_device), then in-process control on the same seed for
     max_abs_du_rad. Returns (summary, result)."""
     model = load_model(weights_file)  # checked before anything is sent
+    if model.carry_state:
+        raise InputError(f"{weights_file}: a carry_state model, which the board's controller "
+                         "does not support yet")
+    if Path(weights_file).stat().st_size > BOARD_MAX_UPLOAD_BYTES:
+        raise InputError(f"{weights_file}: larger than the {BOARD_MAX_UPLOAD_BYTES} bytes the "
+                         "board takes in one upload")
     config = config if config is not None else ControllerConfig()
-    if not rate_hz >= 0:
-        raise InputError(f"--rate {rate_hz}: must be >= 0 (0: as fast as the board answers)")
+    if config.N > BOARD_MAX_N:
+        raise InputError(f"--horizon {config.N}: at most {BOARD_MAX_N} (START carries N in "
+                         "one byte)")
+    if not (rate_hz == 0 or MIN_RATE_HZ <= rate_hz < np.inf):
+        raise InputError(f"--rate {rate_hz:g}: must be 0 (as fast as the board answers) or "
+                         f"{MIN_RATE_HZ:g} Hz or more (the board stops after 0.5 s without "
+                         "sensors)")
     bridge = device = None
     try:
         if simulate_device:

@@ -580,13 +580,29 @@ def test_log_records_a_streaming_board_in_the_format_train_reads(tmp_path):
     assert np.max(np.abs(ds.position_mm - np.asarray(path["points_mm"][1:]))) < 5.0
 
 
-def test_hil_refuses_what_it_cannot_send_to_the_board():
+def test_hil_refuses_what_it_cannot_send_to_the_board(tmp_path):
     """One clear line, exit 2, no board started: no port at all; weights the START frame
     cannot carry (it sends N and the mode only)."""
+    cs = tmp_path / "carry_state.json"
+    cs.write_text(json.dumps({**json.loads(FC.read_text()), "carry_state": True}))
     for args, said in ((["hil"], "--port PORT or --simulate-device"),
                        (["hil", "--simulate-device", "--Q", "1,1,1"], "--Q and --Lam"),
-                       (["hil", "--simulate-device", "--Lam", "500,500"], "--Q and --Lam")):
+                       (["hil", "--simulate-device", "--Lam", "500,500"], "--Q and --Lam"),
+                       (["hil", "--simulate-device", "--horizon", "256"], "--horizon 256: at most"),
+                       (["hil", "--simulate-device", "--rate", "1.9"], "--rate 1.9: must be 0"),
+                       (["hil", "--simulate-device", "--rate", "inf"], "--rate inf: must be 0"),
+                       (["hil", "--simulate-device", "--seconds", "46"], "more than the 5461"),
+                       (["hil", "--simulate-device", "--weights", "rnn"], "--weights rnn: no such"),
+                       (["hil", "--simulate-device", "--weights", str(cs)], "carry_state")):
         r = subprocess.run([sys.executable, "-m", "nlsoft_min", *args], capture_output=True,
                            text=True, timeout=120)
         assert r.returncode == 2 and r.stderr.strip().splitlines() == [r.stderr.strip()]
         assert said in r.stderr and r.stdout == "", (args, r.stderr)
+
+
+def test_the_host_knows_the_boards_limits():
+    config = {}
+    exec((MICRO / "config.py").read_text(), config)  # plain assignments, no imports run
+    assert hil.BOARD_MAX_UPLOAD_BYTES == config["HIL_MAX_UPLOAD_BYTES"]
+    assert hil.MIN_RATE_HZ >= 2.0 / config["HIL_STOP_S"]  # two frames within the stop time
+    assert hil.BOARD_MAX_N == 255 and link.START_FORMAT.endswith("B")  # N: one unsigned byte
