@@ -37,7 +37,6 @@ import json
 import math
 import struct
 import sys
-from array import array
 
 import config
 import rig
@@ -55,8 +54,8 @@ class SetupError(Exception):
 
 
 class PackedPoints:
-    """``points[i]``: value i of the little-endian floats in ``data`` (bytes), read in place:
-    code "f" (float32, path.f32) or "d" (float64, HIL's REFERENCE upload)."""
+    """``points[i]``: value i of the little-endian floats in ``data`` (bytes or bytearray),
+    read in place: code "f" (float32, path.f32) or "d" (float64, HIL's REFERENCE upload)."""
 
     def __init__(self, data, code):
         self.data, self.format, self.size = data, "<" + code, struct.calcsize(code)
@@ -98,8 +97,10 @@ class ReferencePath:
         except OSError:
             raise SetupError(f"{points_file}: missing on the flash (run nlsoft-min "
                              "deploy)") from None
-        if T < 2 or len(data) != 12 * T:
-            raise SetupError(f"{points_file}: {len(data)} bytes, expected n_points = {T} >= 2 "
+        if T < 2:
+            raise SetupError(f"{file}: n_points {T}: need at least 2")
+        if len(data) != 12 * T:
+            raise SetupError(f"{points_file}: {len(data)} bytes, expected n_points = {T} "
                              "points of 3 float32")
         self.points = PackedPoints(data, "f")  # (T*3,) [mm]
         for i in range(3 * T):
@@ -367,8 +368,6 @@ def _maxima(values, w, file):
 
 
 # ------------------------------------------------------------------------ HIL mode
-
-
 class UploadedPath(ReferencePath):
     """HIL mode's reference path: the host's points (T, 3) [mm] as float64 bytes, so the
     board's references are the host's bit for bit (on a float32 board, rounded once)."""

@@ -250,8 +250,14 @@ class Storage:
             return json.load(f)
 
     def read_bytes(self, name):
+        """The file into one buffer of its size: f.read() grows its buffer as it goes,
+        holding up to two copies at once (a path.f32 of 57.6 kB on a ~100 kB heap)."""
+        import os
+
         with open(self.path(name), "rb") as f:
-            return f.read()
+            data = bytearray(os.stat(self.path(name))[6])
+            n = f.readinto(data)
+            return data if n == len(data) else data[:n]
 
     def write_json(self, name, doc):
         """Write through a temporary file, so a reset mid-write keeps the old file."""
@@ -374,6 +380,28 @@ def _uart(machine, settings, **extra):
                         rx=settings["rx"], **extra)
 
 
+def check_uarts(cfg):
+    """ValueError naming two UART settings of config.py that the chosen MODE, SENSOR_SOURCE
+    and LINK_STREAM would open on the same UART id or GPIO pin (one would silently take
+    the other's pins)."""
+    used = []
+    if cfg.TELEMETRY_UART is not None:
+        used.append(("TELEMETRY_UART", cfg.TELEMETRY_UART))
+    if cfg.MODE == "hil" or cfg.LINK_STREAM:
+        used.append(("LINK_UART", cfg.LINK_UART))
+    if cfg.MODE != "hil":
+        if cfg.SENSOR_SOURCE == "serial":
+            used.append(("SENSOR_UART", cfg.SENSOR_UART))
+        used.append(("DXL_UART", cfg.DXL_UART))
+    for i, (b, ub) in enumerate(used):
+        for a, ua in used[:i]:
+            if ua["id"] == ub["id"]:
+                raise ValueError(f"{b} and {a}: both on UART {ub['id']}")
+            for pin in (ub["tx"], ub["rx"]):
+                if pin in (ua["tx"], ua["rx"]):
+                    raise ValueError(f"{b} and {a}: both on GPIO {pin}")
+
+
 def board(cfg):
     """The real hardware on an ESP32, from the settings module ``cfg`` (config.py). MODE
     "hil": the link on LINK_UART, no sensors, LinkServos as the bus; MODE "run": the
@@ -382,6 +410,7 @@ def board(cfg):
     from nlsoft import link
     from nlsoft.model import W_SENSORS
 
+    check_uarts(cfg)
     clock = Clock()
     emit = print if cfg.TELEMETRY_UART is None else UartTelemetry(
         _uart(machine, cfg.TELEMETRY_UART))

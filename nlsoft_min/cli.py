@@ -22,7 +22,7 @@ from nlsoft_min import data, deploy, experiments, footprint, golden, mpvm
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
-from nlsoft_min.files import atomic_open
+from nlsoft_min.files import atomic_open, check_folder
 from nlsoft_min.model import (
     ARCHITECTURES,
     FLASH_LIMIT_BYTES,
@@ -178,9 +178,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_train_all(args) -> int:
-    out_dir = Path(args.out_dir)
-    if not out_dir.is_dir():
-        raise InputError(f"--out-dir {out_dir}: folder does not exist")
+    out_dir = check_folder(f"--out-dir {args.out_dir}", args.out_dir)
     cfg = _train_config(args)
     _positive("--repeats", args.repeats)
     names = args.models or list(ARCHITECTURES)
@@ -444,10 +442,8 @@ def cmd_disturb(args) -> int:
 
 def cmd_figures(args) -> int:
     from nlsoft_min import figures
+    out = check_folder(f"--out {args.out}", args.out)
     figures._pyplot()  # fail early, with one line, when matplotlib is missing
-    out = Path(args.out)
-    if not out.is_dir():
-        raise InputError(f"--out {out}: folder does not exist")
     gru = load_model(_shipped("gru"))
     written = [figures.hysteresis_loop(out / "hysteresis.png", args.seed)]
     _log("figures: model predictions on fresh twin data ...")
@@ -469,9 +465,7 @@ def _ratio(value) -> str:
 
 
 def cmd_demo(args) -> int:
-    out = Path(args.out)
-    if not out.is_dir():
-        raise InputError(f"--out {out}: folder does not exist")
+    out = check_folder(f"--out {args.out}", args.out)
     model = load_model(_shipped(DEMO_RUN["weights"]))
     _log(f"demo: {DEMO_RUN['weights'].upper()} tracks the {DEMO_RUN['path']} on the twin for "
          f"{DEMO_RUN['seconds']:g} s ...")

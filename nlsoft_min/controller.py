@@ -72,6 +72,16 @@ class ControllerConfig:
     def __post_init__(self):
         if self.N2 is None:
             self.N2 = self.N
+        for name in ("N", "N1", "N2", "Nc", "iterations"):  # counts: 3.0 becomes 3
+            v = _number(getattr(self, name))
+            if v is None or not math.isfinite(v) or v != int(v):
+                raise InputError(f"{name} = {getattr(self, name)!r}: need a whole number")
+            setattr(self, name, int(v))
+        for name in ("s", "eps"):
+            v = _number(getattr(self, name))
+            if v is None or not math.isfinite(v) or v <= 0.0:
+                raise InputError(f"{name} = {getattr(self, name)!r}: need a finite number > 0")
+            setattr(self, name, v)
         if not 1 <= self.N1 <= self.N2 <= self.N:
             raise InputError(f"need 1 <= N1 <= N2 <= N, got N1={self.N1} N2={self.N2} "
                              f"N={self.N}")
@@ -79,8 +89,8 @@ class ControllerConfig:
             raise InputError(f"need 1 <= Nc <= N, got Nc={self.Nc} N={self.N}")
         if self.mode not in MODES:
             raise InputError(f"derivative mode {self.mode!r}: choose one of {', '.join(MODES)}")
-        if self.iterations < 1 or self.s <= 0 or self.eps <= 0:
-            raise InputError("iterations >= 1, s > 0 and eps > 0 are required")
+        if self.iterations < 1:
+            raise InputError(f"iterations = {self.iterations}: need at least 1")
         lo, hi = np.array(self.u_min_rad, dtype=float), np.array(self.u_max_rad, dtype=float)
         if lo.shape != (M_INPUTS,) or hi.shape != (M_INPUTS,) or np.any(lo >= hi):
             raise InputError(f"servo limits must be {M_INPUTS} pairs with u_min < u_max")

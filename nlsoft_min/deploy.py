@@ -10,11 +10,12 @@ The board's file system after a deploy:
 
 path.json holds dt_s [s], u0_rad (2,) the start pose, y0_mm (3,) the neutral point (the
 end effector's position at rest at u0), n_points T and points_file; path.f32 the points
-(T, 3) [mm] as little-endian float32, which the board keeps packed (12 bytes a point;
-as JSON lists json.load allocated 87, main.ReferencePath). The neutral point is the
-twin's unless ``--neutral-mm`` gives the one measured on the rig; the twin's is found as
-in experiments.run_path (``experiments.settle``, seed 0). Every point must lie in the
-model's output range, where the controller accepts references (controller.Controller.step).
+(T, 3) [mm] as little-endian float32, which the board keeps packed (main.ReferencePath:
+12 bytes a point; json.load of the 20 s Eight as JSON lists allocated 208,864 bytes).
+The neutral point is the twin's unless ``--neutral-mm`` gives the one measured on the
+rig; the twin's is found as in experiments.run_path (``experiments.settle``, seed 0).
+Every point must lie in the model's output range, where the controller accepts
+references (controller.Controller.step).
 
 The files are first staged in a local folder (``--stage``, default build/esp32 in the
 repository), then copied with mpremote, one call per line of ``commands``; ``--mpy``
@@ -32,6 +33,7 @@ import re
 import shlex
 import shutil
 import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,8 +43,8 @@ from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import settle
 from nlsoft_min.model import ARCHITECTURES, load_model
-from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
-from nlsoft_min.trajectories import make
+from nlsoft_min.plant import PlantParams, SoftActuator
+from nlsoft_min.trajectories import check_length, make
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 MICROPYTHON_DIR = ROOT / "micropython"
@@ -55,6 +57,7 @@ WEIGHTS_LINE = re.compile(r"^WEIGHTS_FILE = .*$", re.MULTILINE)
 MPREMOTE_HELP = 'mpremote is not installed: pip install -e ".[deploy]"'
 MPY_CROSS_HELP = 'mpy-cross is not installed: pip install -e ".[deploy]"'
 TWIN_SEED = 0  # noise seed of the twin whose neutral point path.json uses by default
+MEASURED = "measured (--neutral-mm)"  # path.json's neutral_from when the user gave it
 POINTS_FILE = "path.f32"  # the path's points on the board
 # The most points a deployed path may have: 40 s at 120 Hz, 57.6 kB as float32, about half
 # the heap of an ESP32 without PSRAM (docs/esp32.md).
@@ -95,12 +98,20 @@ def weights_file(name: str) -> Path:
     return path
 
 
+def board_model(source: Path):
+    """The model in the weights file ``source``, refused when the board cannot run it."""
+    model = load_model(source)
+    if model.carry_state:
+        raise InputError(f"{source}: a carry_state model, which the board's controller does "
+                         "not support yet")
+    return model
+
+
 def path_doc(model, name, neutral_mm, u0_rad, seconds=None, neutral_from="twin") -> dict:
-    """path.json's content (main.ReferencePath): the path ``name`` around neutral_mm (3,)
+    """path.json's content (main.ReferencePath) and, as points_mm (T, 3) [mm], the points
+    that board_path_files writes to points_file: the path ``name`` around neutral_mm (3,)
     [mm], started at u0_rad (2,) [rad]; InputError if it leaves the model's output range."""
-    if seconds is not None and seconds > MAX_PATH_POINTS * DT_S:  # before building it
-        raise InputError(f"--seconds {seconds:g}: the board takes paths of up to "
-                         f"{MAX_PATH_POINTS * DT_S:g} s ({MAX_PATH_POINTS} points)")
+    check_length(name, seconds, MAX_PATH_POINTS)  # before building it
     try:
         path = make(name, neutral_mm, seconds)
     except InputError:  # an unknown name or a bad CSV file, already one line
@@ -108,18 +119,15 @@ def path_doc(model, name, neutral_mm, u0_rad, seconds=None, neutral_from="twin")
     except ValueError as e:  # a bad neutral point or length
         raise InputError(f"path {name!r}: {e}") from None
     lo, hi = model.y_offset - model.y_scale, model.y_offset + model.y_scale  # (3,) [mm]
-    hint = "--neutral-mm" if neutral_from.startswith("measured") else "--u0-deg and --path"
-    for what, y in (("neutral point", np.asarray(neutral_mm, float)[None, :]),
-                    (f"path {name!r}", path.positions_mm)):
+    moved_by = "--neutral-mm" if neutral_from == MEASURED else "--u0-deg"  # the neutral point
+    for what, y, hint in (("neutral point", np.asarray(neutral_mm, float)[None, :], moved_by),
+                          (f"path {name!r}", path.positions_mm, f"{moved_by} and --path")):
         out = np.flatnonzero(np.any((y < lo) | (y > hi), axis=1))
         if out.size:
             raise InputError(f"{what} leaves the model's workspace at {y[out[0]].round(2)} "
                              f"mm (range {lo.round(2)} .. {hi.round(2)} mm): the controller "
                              f"would refuse it; check {hint}")
     T = len(path.positions_mm)
-    if not 2 <= T <= MAX_PATH_POINTS:
-        raise InputError(f"path {name!r}: {T} points; the board takes 2 to {MAX_PATH_POINTS} "
-                         f"({MAX_PATH_POINTS * path.dt_s:g} s): check --seconds or the file's t")
     return {"name": path.name, "dt_s": path.dt_s, "u0_rad": [float(v) for v in u0_rad],
             "y0_mm": [float(v) for v in neutral_mm], "neutral_from": neutral_from,
             "n_points": T, "points_file": POINTS_FILE,
@@ -154,7 +162,7 @@ def plan(port, weights="gru", path="eight", neutral_mm=None, u0_deg=None, second
         raise InputError(f"{MICROPYTHON_DIR}: the ESP32 application is missing (deploy runs "
                          "from a checkout of the repository)")
     source = weights_file(weights)
-    model = load_model(source)
+    model = board_model(source)
     u0_rad = np.deg2rad(np.asarray(U0_DEG if u0_deg is None else u0_deg, float))
     if u0_rad.shape != (2,) or not np.all(np.isfinite(u0_rad)):
         raise InputError(f"--u0-deg {u0_deg}: expected 2 finite angles [deg]")
@@ -163,13 +171,13 @@ def plan(port, weights="gru", path="eight", neutral_mm=None, u0_deg=None, second
         raise InputError(f"--u0-deg {' '.join(f'{v:g}' for v in np.rad2deg(u0_rad))}: outside "
                          f"the command range {np.rad2deg(limits.u_min_rad).round(1).tolist()} .. "
                          f"{np.rad2deg(limits.u_max_rad).round(1).tolist()} deg")
-    if model.carry_state:
-        raise InputError(f"{source}: a carry_state model, which the board's controller does "
-                         "not support yet")
     if neutral_mm is None:
         neutral, neutral_from = twin_neutral_mm(u0_rad), f"twin (seed {TWIN_SEED})"
     else:
-        neutral, neutral_from = np.asarray(neutral_mm, float), "measured (--neutral-mm)"
+        neutral, neutral_from = np.asarray(neutral_mm, float), MEASURED
+        if neutral.shape != (3,) or not np.all(np.isfinite(neutral)):
+            raise InputError(f"--neutral-mm {' '.join(f'{v:g}' for v in neutral.ravel())}: "
+                             "expected 3 finite positions [mm]")
     doc = path_doc(model, path, neutral, u0_rad, seconds, neutral_from)
 
     stage = Path(stage) if stage is not None else STAGE_DIR
@@ -255,6 +263,11 @@ def execute(p: Plan, dry_run=False, echo=print) -> None:
 
 
 def _run(cmd, may_fail=False) -> None:
-    done = subprocess.run(cmd)
+    """Run cmd, its output shown; a failure is one line carrying the tool's last word."""
+    done = subprocess.run(cmd, stderr=subprocess.PIPE, text=True, errors="replace")
+    said = done.stderr.strip().splitlines()
     if done.returncode != 0 and not may_fail:
-        raise InputError(f"{shlex.join(cmd)}: failed (exit status {done.returncode})")
+        why = f": {said[-1].strip()}" if said else ""
+        raise InputError(f"{shlex.join(cmd)}: failed (exit status {done.returncode}){why}")
+    if done.returncode == 0 and said:
+        print(done.stderr, end="", file=sys.stderr)  # the tool's warnings, as it wrote them

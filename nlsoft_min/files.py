@@ -33,3 +33,14 @@ def atomic_open(path: str | os.PathLike, binary: bool = False):
         if isinstance(e, OSError):
             raise InputError(f"{path}: cannot write ({e.strerror or e})") from e
         raise
+
+
+def check_folder(name, folder) -> Path:
+    """folder as a Path, or InputError naming it (``name``: the option or the path itself)
+    when it is missing or is a file."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{name}: not a folder")
+    if not folder.is_dir():
+        raise InputError(f"{name}: folder does not exist")
+    return folder

@@ -41,7 +41,7 @@ from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import LOAD_G, run_path
-from nlsoft_min.files import atomic_open
+from nlsoft_min.files import atomic_open, check_folder
 from nlsoft_min.model import (
     M_INPUTS,
     N_OUTPUTS,
@@ -126,9 +126,7 @@ def record_episode(name: str, mode: str, weights_dir) -> dict:
 
 def record(out_dir=GOLDEN_DIR, weights_dir=ROOT / "weights", log=None) -> list:
     """Record every model and mode into out_dir; returns the files written."""
-    out_dir = Path(out_dir)
-    if not out_dir.is_dir():
-        raise InputError(f"{out_dir}: folder does not exist")
+    out_dir = check_folder(out_dir, out_dir)
     docs = {}
     for name in MODELS:
         if not (Path(weights_dir) / f"{name}.json").is_file():

@@ -41,11 +41,11 @@ import numpy as np
 
 from nlsoft_min import data, link
 from nlsoft_min.controller import ControllerConfig
+from nlsoft_min.deploy import board_model
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import check_scored, rmse_mm, run_path, settle
-from nlsoft_min.model import load_model
 from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
-from nlsoft_min.trajectories import RAMP_S, make
+from nlsoft_min.trajectories import RAMP_S, check_length, make
 
 MICROPYTHON_DIR = Path(__file__).resolve().parent.parent / "micropython"
 RATE_HZ = 1.0 / DT_S  # the rig's 120 Hz
@@ -64,6 +64,7 @@ LOG_IDLE_S = 2.0  # [s] of silence after START that end a recording
 MIN_RATE_HZ = 4.0
 BOARD_MAX_UPLOAD_BYTES = 131072
 BOARD_MAX_N = 255
+BOARD_MAX_POINTS = BOARD_MAX_UPLOAD_BYTES // 24  # reference points of 3 float64
 # The simulated device: micropython/main.py's HIL mode on the pty named by argv[1]. Ctrl-C
 # (SIGINT) is its safe stop, so it is made to raise KeyboardInterrupt even when started
 # from a background job, whose shell hands SIGINT down ignored.
@@ -87,8 +88,9 @@ class SerialPort:
         self.port = None
         self.errors = self.reopens = 0
         self.next_open_s = 0.0
+        self.open_error = ""  # why the last open failed, for the user
         if not self._open():
-            raise LinkError(f"--port {name}: cannot open it")
+            raise LinkError(f"--port {name}: cannot open it ({self.open_error})")
 
     def _open(self) -> bool:
         import serial  # pyserial, only where a port is opened
@@ -96,8 +98,9 @@ class SerialPort:
         self.next_open_s = time.monotonic() + REOPEN_S
         try:
             self.port = serial.Serial(self.name, self.baudrate, timeout=0)
-        except (serial.SerialException, OSError):
+        except (serial.SerialException, OSError) as exc:
             self.port = None
+            self.open_error = os.strerror(exc.errno) if exc.errno else str(exc)
         return self.port is not None
 
     def close(self) -> None:
@@ -379,14 +382,10 @@ def run(session: Session, weights_file, path_name="eight", seconds=None, seed=0,
     config = config if config is not None else ControllerConfig()
     params = PlantParams()
     plant, obs, neutral = _settled_twin(params, seed)
+    check_length(path_name, seconds, BOARD_MAX_POINTS, "the board's upload")
     path = make(path_name, neutral, seconds)
     T = len(path.positions_mm) - 1
     check_scored(T, path.dt_s)  # before the board is sent anything
-    most = BOARD_MAX_UPLOAD_BYTES // 24  # points of 3 float64
-    if len(path.positions_mm) > most:
-        raise InputError(f"path {path.name!r}: {len(path.positions_mm)} points, more than the "
-                         f"{most} ({most * DT_S:.1f} s) the board takes in one upload: shorten "
-                         "--seconds")
     max_raw = plant.calibration_max[0]  # (w,) [counts]
     u_applied = np.asarray(params.u_start_rad, float)
     session.upload(link.WEIGHTS, Path(weights_file).read_bytes())
@@ -489,10 +488,7 @@ def hil(port_name, simulate_device, weights_file, path_name="eight", seconds=Non
     """``nlsoft-min hil``: a run on the board at ``port_name``, or on the simulated
     device (simulate_device), then in-process control on the same seed for
     max_abs_du_rad. Returns (summary, result)."""
-    model = load_model(weights_file)  # checked before anything is sent
-    if model.carry_state:
-        raise InputError(f"{weights_file}: a carry_state model, which the board's controller "
-                         "does not support yet")
+    model = board_model(weights_file)  # checked before anything is sent
     if Path(weights_file).stat().st_size > BOARD_MAX_UPLOAD_BYTES:
         raise InputError(f"{weights_file}: larger than the {BOARD_MAX_UPLOAD_BYTES} bytes the "
                          "board takes in one upload")
@@ -504,6 +500,7 @@ def hil(port_name, simulate_device, weights_file, path_name="eight", seconds=Non
         raise InputError(f"--rate {rate_hz:g}: must be 0 (as fast as the board answers) or "
                          f"{MIN_RATE_HZ:g} Hz or more (the board stops after 0.5 s without "
                          "sensors)")
+    check_length(path_name, seconds, BOARD_MAX_POINTS, "the board's upload")
     bridge = device = None
     try:
         if simulate_device:

@@ -169,6 +169,15 @@ def test_a_report_path_in_a_missing_folder_is_refused_before_any_work(log_csv, t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json"]
 
 
+def test_an_output_folder_that_is_a_file_is_refused(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("mine")  # must survive the refused commands
+    for args in (("demo", "--out", afile), ("figures", "--out", afile),
+                 ("train-all", "--out-dir", afile)):
+        assert_clean_error(run(*args), f"{args[-2]} {afile}: not a folder")
+    assert afile.read_text() == "mine" and sorted(tmp_path.iterdir()) == [afile]
+
+
 def test_json_to_stdout_is_the_json_alone():
     result = run("track", "--seconds", 1.5, "--json", "-")
     assert result.returncode == 0, result.stderr

@@ -110,12 +110,26 @@ BAD_WEIGHTS = [  # Q or Lambda of Eq. (cost) that ControllerConfig refuses, with
 ]
 
 
-@pytest.mark.parametrize("bad", BAD_WEIGHTS, ids=[repr(b) for b in BAD_WEIGHTS])
-def test_bad_output_or_rate_weights_are_refused_with_one_line(bad):
+BAD_COUNTS = [  # horizons, iterations, barrier strength and stencil step that are refused
+    {"N": "abc"}, {"N": 2.5}, {"N": True}, {"N": None}, {"Nc": "1"}, {"iterations": 1.5},
+    {"N1": float("inf")}, {"iterations": 0}, {"s": None}, {"s": -1.0}, {"s": float("nan")},
+    {"eps": "1e-3"}, {"eps": 0.0}, {"eps": float("inf")},
+]
+
+
+@pytest.mark.parametrize("bad", BAD_WEIGHTS + BAD_COUNTS,
+                         ids=[repr(b) for b in BAD_WEIGHTS + BAD_COUNTS])
+def test_bad_settings_are_refused_with_one_line(bad):
     (name, value), = bad.items()
     with pytest.raises(InputError) as e:
         ControllerConfig(**bad)
     assert str(e.value).startswith(f"{name} = {value!r}: need ") and "\n" not in str(e.value)
+
+
+def test_whole_numbers_of_any_type_become_ints():
+    c = ControllerConfig(N=np.int64(6), Nc=2.0, iterations=np.float64(3))
+    assert (c.N, c.N2, c.Nc, c.iterations) == (6, 6, 2, 3)
+    assert all(type(v) is int for v in (c.N, c.N2, c.Nc, c.iterations))
 
 
 def test_weights_as_arrays_or_semidefinite_matrices_are_taken():

@@ -165,6 +165,7 @@ def test_the_path_fits_every_shipped_model():
     (["--weights", "nosuch"], ["--weights nosuch: no such weights file", "fc, gru, lstm"]),
     (["--path", "circle"], ["unknown path 'circle'", "eight"]),
     (["--neutral-mm", 0, 0, 0], ["neutral point leaves the model's workspace", "--neutral-mm"]),
+    (["--neutral-mm", "nan", 0, 0], ["--neutral-mm nan 0 0: expected 3 finite positions"]),
     (["--seconds", 0], ["--seconds 0", "positive"]),
     (["--u0-deg", "nan", 0], ["--u0-deg"]),
     (["--seconds", 0.001], ["path 'eight': 1 points", "2 to 4800 (40 s)"]),
@@ -194,6 +195,20 @@ def test_missing_tools_are_named_with_the_install_command(tmp_path):
                  path_env=str(tools(tmp_path, "mpremote")))
     assert_clean_error(result, "mpy-cross is not installed", 'pip install -e ".[deploy]"')
     assert result.stdout == "" and not stage.exists()
+
+
+def test_a_board_that_cannot_be_reached_is_one_line_with_mpremotes_reason(tmp_path):
+    """mpremote's own complaint goes into the one error line, not beside it."""
+    bin_dir = tools(tmp_path, "mpremote")
+    (bin_dir / "mpremote").write_text(
+        '#!/bin/sh\necho "mpremote $*" >> "$DEPLOY_LOG"\n'
+        'echo "mpremote: failed to access $2 (it may be in use by another program)" >&2\n'
+        'exit 1\n')
+    log = tmp_path / "log"
+    result = run("--port", PORT, "--stage", tmp_path / "stage", path_env=str(bin_dir), log=log)
+    assert_clean_error(result, f"mpremote connect {PORT} fs cp -r", "failed (exit status 1): "
+                       f"mpremote: failed to access {PORT} (it may be in use by another program)")
+    assert len(log.read_text().splitlines()) == 1  # nothing after the failed copy
 
 
 def test_a_foreign_stage_folder_is_not_cleared(tmp_path):

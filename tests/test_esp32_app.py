@@ -401,7 +401,8 @@ rec.dump(reason=reason, k=app.k, stopped=app.stopped)
 @pytest.mark.parametrize("change, message", [
     ({"dt_s": 0.01}, "path.json: dt_s 0.01 does not match RATE_HZ 120"),
     ({"points_mm": [[1.0, 2.0, float("nan")]] * 5}, "path.f32: point 0 is not finite"),
-    ({"n_points": 6}, "path.f32: 60 bytes, expected n_points = 6 >= 2 points of 3 float32"),
+    ({"n_points": 6}, "path.f32: 60 bytes, expected n_points = 6 points of 3 float32"),
+    ({"n_points": 1, "points_mm": [[1.0, 2.0, 3.0]]}, "path.json: n_points 1: need at least 2"),
     ({"n_points": "many"}, "path.json: needs name, dt_s, u0_rad, y0_mm, n_points and "
                            "points_file"),
     ({"points_file": "gone.f32"}, "gone.f32: missing on the flash (run nlsoft-min deploy)"),
@@ -493,6 +494,31 @@ print(json.dumps({{"calls": machine.CALLS, "first": first, "reset": hw.reset_by_
     assert out["char_us"] == CHAR_US and out["ids"] == [1, 2] and out["emit"] is True
     assert out["stored"] == {"a": [1, 2.5]}
 
+
+@pytest.mark.parametrize("settings, message", [
+    ({"SENSOR_SOURCE": "serial", "LINK_STREAM": True}, "SENSOR_UART and LINK_UART: both on UART 1"),
+    ({"TELEMETRY_UART": {"id": 0, "baudrate": 115200, "tx": 17, "rx": 3}},
+     "DXL_UART and TELEMETRY_UART: both on GPIO 17"),
+    ({"MODE": "hil", "TELEMETRY_UART": {"id": 1, "baudrate": 115200, "tx": 1, "rx": 3}},
+     "LINK_UART and TELEMETRY_UART: both on UART 1"),
+    ({"SENSOR_SOURCE": "serial"}, None),  # the shipped pins: serial sensors, no stream
+    ({"MODE": "hil", "SENSOR_SOURCE": "serial"}, None),  # HIL opens no sensor UART
+])
+def test_board_refuses_two_uarts_on_the_same_pins(board, settings, message):
+    """Before any pin is touched: which two settings of config.py clash, and on what."""
+    out = board(f"""
+import json, config, machine, rig
+for key, value in {settings!r}.items():
+    setattr(config, key, value)
+try:
+    rig.board(config)
+    error = None
+except ValueError as e:
+    error = str(e)
+print(json.dumps({{"error": error, "uarts": [c for c in machine.CALLS if c[0] == "UART"]}}))
+""", dict(board_files(), **{"/board/machine.py": FAKE_MACHINE}))
+    assert out["error"] == message
+    assert (out["uarts"] == []) == (message is not None)
 
 # ------------------------------------------------------------------------ main()
 def test_main_after_a_watchdog_reset_only_turns_the_torque_off(board):

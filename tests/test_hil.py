@@ -581,17 +581,22 @@ def test_log_records_a_streaming_board_in_the_format_train_reads(tmp_path):
 
 
 def test_hil_refuses_what_it_cannot_send_to_the_board(tmp_path):
-    """One clear line, exit 2, no board started: no port at all; weights the START frame
-    cannot carry (it sends N and the mode only)."""
+    """One clear line, exit 2, before a board is started: no port, or one that does not
+    open; settings the START frame cannot carry (it sends N and the mode only); a rate,
+    path or weights beyond the board's limits."""
     cs = tmp_path / "carry_state.json"
     cs.write_text(json.dumps({**json.loads(FC.read_text()), "carry_state": True}))
     for args, said in ((["hil"], "--port PORT or --simulate-device"),
+                       (["hil", "--port", "/dev/ttyNOPE"],
+                        "--port /dev/ttyNOPE: cannot open it (No such file or directory)"),
                        (["hil", "--simulate-device", "--Q", "1,1,1"], "--Q and --Lam"),
                        (["hil", "--simulate-device", "--Lam", "500,500"], "--Q and --Lam"),
                        (["hil", "--simulate-device", "--horizon", "256"], "--horizon 256: at most"),
                        (["hil", "--simulate-device", "--rate", "1.9"], "--rate 1.9: must be 0"),
                        (["hil", "--simulate-device", "--rate", "inf"], "--rate inf: must be 0"),
-                       (["hil", "--simulate-device", "--seconds", "46"], "more than the 5461"),
+                       (["hil", "--simulate-device", "--seconds", "46"],
+                        "--seconds 46: the board's upload takes paths of up to 45.51 s (5461"),
+                       (["hil", "--simulate-device", "--seconds", "1e9"], "--seconds 1e+09: "),
                        (["hil", "--simulate-device", "--weights", "rnn"], "--weights rnn: no such"),
                        (["hil", "--simulate-device", "--weights", str(cs)], "carry_state")):
         r = subprocess.run([sys.executable, "-m", "nlsoft_min", *args], capture_output=True,

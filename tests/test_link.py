@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 from nlsoft_min import link, mpvm
+from nlsoft_min.hil import BOARD_MAX_UPLOAD_BYTES
+from nlsoft_min.trajectories import make
 
 ROOT = Path(__file__).resolve().parent.parent
 PORT_LINK = ROOT / "micropython" / "nlsoft" / "link.py"
@@ -199,6 +201,23 @@ def test_the_size_table_in_docs_protocol_md_holds():
         for cell, baud in zip(cells[2:4], BAUDS):
             assert cell == f"{100 * bits / baud:.1f} %", (cell, baud)
 
+
+def test_the_upload_sentence_in_docs_protocol_md_holds():
+    """Chunk and ACK sizes, chunks for the GRU's weights and the 20 s Eight, the largest
+    path the board takes: recomputed from the formats, the files and config.py."""
+    chunk = len(link.encode(link.WEIGHTS, 0, bytes(link.PAYLOAD_BYTES[link.WEIGHTS][1])))
+    ack = frame_bytes(link.ACK)
+    weights = (ROOT / "weights" / "gru.json").stat().st_size
+    points = len(make("eight", np.zeros(3)).positions_mm)
+    most = BOARD_MAX_UPLOAD_BYTES // 24  # points of 3 float64
+    text = " ".join((ROOT / "docs" / "protocol.md").read_text().split())
+    said = (f"An upload chunk is {chunk} bytes and its ACK {ack}: the GRU's weights "
+            f"({weights:,} bytes) take {-(-weights // link.CHUNK_BYTES)} chunks, a 20 s Eight "
+            f"({points:,} points of 3 float64, {24 * points:,} bytes) "
+            f"{-(-24 * points // link.CHUNK_BYTES)}. The board takes uploads of up to "
+            f"{BOARD_MAX_UPLOAD_BYTES:,} bytes (config.HIL_MAX_UPLOAD_BYTES), a path of "
+            f"{most:,} points ({most / RATE_HZ:.1f} s at {RATE_HZ:g} Hz)")
+    assert said in text, said
 
 # ------------------------------------------------------------------------ MicroPython
 MP_CHECK = """

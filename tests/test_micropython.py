@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_controller import BAD_COUNTS
 
 from nlsoft_min import mpvm
 from nlsoft_min.controller import Controller, ControllerConfig
@@ -199,6 +200,29 @@ print(json.dumps(said))
     assert out == expected and expected[:2] == ["ok", "ok"] and expected[-3] == "ok"
     assert "ok" not in expected[2:-3] + expected[-2:]
 
+
+def test_counts_and_steps_are_checked_the_same_way_under_micropython():
+    bad = [b for b in BAD_COUNTS  # what JSON carries: no NaN or inf
+           if not any(isinstance(v, float) and not np.isfinite(v) for v in b.values())]
+    out = run_mp(f"""
+import json
+from nlsoft.controller import ControllerConfig
+from nlsoft.errors import InputError
+said = []
+for settings in json.loads({json.dumps(json.dumps(bad + [{"N": 6.0, "Nc": 2}]))}):
+    try:
+        c = ControllerConfig(**settings)
+        said.append([c.N, c.Nc])
+    except InputError as e:
+        said.append(str(e))
+print(json.dumps(said))
+""")
+    expected = []
+    for settings in bad:
+        with pytest.raises(InputError) as e:
+            ControllerConfig(**settings)
+        expected.append(str(e.value))
+    assert len(bad) >= 10 and out == expected + [[6, 2]]
 
 FAULT_FEED = [  # (sensors, reference rows): what a broken rig or link can deliver
     ("good", "good"), ("nan", "good"), ("good", "good"), ("short", "good"),
