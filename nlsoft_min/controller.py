@@ -34,10 +34,12 @@ from nlsoft_min.predictor import control_selections, predict_horizon
 from nlsoft_min.solver import newton_iteration, project
 
 FAULTS = ("sensors", "reference", "solver")
-# Share of the barrier width that commands keep clear of its poles: 0.015 deg of the
-# RX-64's 150 deg, far below its 0.29 deg step, and wide enough that float32 still
-# resolves the barrier there (at 1e-6 its round-off moved J by ~1, a tie of the solver).
-POLE_MARGIN = 1e-4
+# Share of the barrier width that commands keep clear of its poles: 0.15 deg of the
+# RX-64's 150 deg, below its 0.29 deg step. Nearer, the barrier's curvature (~1e6 at 1e-4)
+# makes the Newton step amplify round-off: a free golden replay of FC stencil-shared with
+# other arithmetic (another CPU's BLAS) moved by 8.7e-8 rad at 1e-4, 3.5e-10 at 1e-3; at
+# 1e-6 float32 no longer resolved the barrier (its round-off moved J by ~1).
+POLE_MARGIN = 1e-3
 
 
 @dataclass

@@ -6,6 +6,11 @@ nlsoft_min and micropython/nlsoft under CPython in full, through the real MicroP
 interpreter for the first MP_STEPS steps of every episode and the whole of one, and
 nlsoft_min in float32. The complete MicroPython replay of every episode takes about
 nine minutes on two cores: ``nlsoft-min golden verify`` (docs/esp32.md has its result).
+
+Against the stored recordings the bound is golden.TOLERANCE_RAD: they were recorded on
+one CPU, and another CPU's numpy and BLAS kernels round differently (by ~1e-13 rad a
+step, measured between an Intel Xeon and an AMD EPYC). Bit-for-bit equality of
+nlsoft_min and the port under CPython is checked on episodes recorded here and now.
 """
 
 import json
@@ -37,27 +42,54 @@ def test_every_model_and_mode_has_an_episode_with_the_hard_parts(docs):
                                                          ("em_disturbance", 0.05)}
         hi, lo = np.array(doc["config"]["u_max_rad"]), np.array(doc["config"]["u_min_rad"])
         assert np.all(u <= hi) and np.all(u >= lo), name
-        assert np.min(np.minimum(hi - u, u - lo)) < 1e-3, f"{name}: never reached a limit"
+        ctl = golden.controller(doc)  # its box: the limits less POLE_MARGIN of the range
+        assert np.all(u <= ctl.hi) and np.all(u >= ctl.lo), name
+        assert np.min(np.minimum(ctl.hi - u, u - ctl.lo)) < 1e-9, f"{name}: never reached a limit"
 
 
 def test_the_recordings_are_what_the_current_code_records(docs):
+    """A stale recording (the controller or twin changed since) differs by far more."""
     fresh = golden.record_episode("fc", "chain", golden.ROOT / "weights")
-    assert fresh["u_rad"] == docs["fc_chain.json"]["u_rad"]
-    assert fresh["sensors"] == docs["fc_chain.json"]["sensors"]
+    for key in ("u_rad", "sensors", "reference_mm", "y_hat_mm"):
+        assert np.array(fresh[key]).shape == np.array(docs["fc_chain.json"][key]).shape, key
+        diff = np.max(np.abs(np.array(fresh[key]) - np.array(docs["fc_chain.json"][key])))
+        assert diff <= golden.TOLERANCE_RAD, (key, diff)  # rad, or mm and sensor units
+    assert fresh["events"] == docs["fc_chain.json"]["events"]
 
 
-def test_nlsoft_min_and_the_port_under_cpython_replay_every_episode_exactly():
+def test_nlsoft_min_and_the_port_under_cpython_replay_every_episode():
     report = golden.verify(FILES, runtimes=("nlsoft_min", "micropython-cpython"))
     for name, episode in report["episodes"].items():
         for runtime, du in episode["max_abs_du_rad"].items():
             assert du <= golden.TOLERANCE_RAD, (name, runtime, du)
-        assert episode["step_max_abs_du_rad"] == {"nlsoft_min": 0.0,
-                                                  "micropython-cpython": 0.0}, name
+        for runtime, du in episode["step_max_abs_du_rad"].items():
+            assert du <= golden.TOLERANCE_RAD, (name, runtime, du)
         assert episode["backend"]["micropython-cpython"] == "numpy"
     assert report["float32_step_max_abs_du_rad"] <= golden.FLOAT32_TOLERANCE_RAD, report
     assert report["float32_free_max_abs_du_rad"] >= report["float32_step_max_abs_du_rad"]
     assert report["passed"] and not report["missing"]
 
+
+EXACT = [("fc", "stencil-shared"), ("fc", "stencil"), ("gru", "chain"), ("lstm", "backprop")]
+EXACT_STEPS = 150  # replayed of each fresh episode (the stencil ones drift most)
+
+
+def test_nlsoft_min_and_the_port_under_cpython_agree_bit_for_bit(tmp_path):
+    """On episodes recorded in this process, with this CPU's arithmetic: the port, line
+    for line the same on numpy, gives exactly the commands nlsoft_min gave."""
+    files = []
+    for model, mode in EXACT:
+        files.append(tmp_path / f"{model}_{mode}.json")
+        files[-1].write_text(json.dumps(golden.record_episode(model, mode,
+                                                              golden.ROOT / "weights")))
+    report = golden.verify(files, steps=EXACT_STEPS,
+                           runtimes=("nlsoft_min", "micropython-cpython"), float32=False)
+    assert len(report["episodes"]) == len(EXACT)
+    for name, episode in report["episodes"].items():
+        assert episode["steps"] == EXACT_STEPS
+        assert episode["max_abs_du_rad"] == {"nlsoft_min": 0.0, "micropython-cpython": 0.0}
+        assert episode["step_max_abs_du_rad"] == {"nlsoft_min": 0.0,
+                                                  "micropython-cpython": 0.0}, name
 
 def test_the_port_under_micropython_replays_every_episode():
     report = golden.verify(FILES, steps=MP_STEPS, runtimes=("micropython-mp",), float32=False)
@@ -110,6 +142,7 @@ def test_golden_verify_command(tmp_path):
     (("golden", "verify", "--runtimes", "java"), "unknown runtime 'java'"),
     (("golden", "verify", "--steps", "0"), "--steps 0: must be at least 1"),
     (("golden", "record", "--out-dir", "no/such/dir"), "no/such/dir: folder does not exist"),
+    (("golden", "record", "--out-dir", "README.md"), "README.md: not a folder"),
 ])
 def test_golden_command_errors(args, message):
     done = cli(*args)
