@@ -4,8 +4,8 @@ tests/golden/MODEL_MODE.json are closed-loop episodes of the NumPy controller on
 twin (regenerate: ``nlsoft-min golden record``). Here they are replayed through
 nlsoft_min and micropython/nlsoft under CPython in full, through the real MicroPython
 interpreter for the first MP_STEPS steps of every episode and the whole of one, and
-nlsoft_min in float32. The complete MicroPython replay of every episode takes about
-nine minutes on two cores: ``nlsoft-min golden verify`` (docs/esp32.md has its result).
+nlsoft_min in float32. The complete MicroPython replay of every episode takes 15 to 40
+minutes on two cores: ``nlsoft-min golden verify`` (docs/esp32.md has its result).
 
 Against the stored recordings the bound is golden.TOLERANCE_RAD: they were recorded on
 one CPU, and another CPU's numpy and BLAS kernels round differently (by ~1e-13 rad a
