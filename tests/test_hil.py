@@ -334,8 +334,11 @@ def test_hil_on_the_simulated_device_equals_in_process_control(tmp_path, capsys)
     ln = doc["link"]
     chunks = -(-GRU.stat().st_size // 192) + -(-(T + 1) * 24 // 192)  # 88 + 128 chunks
     assert ln["sent"] == T + chunks + 2  # SENSORS, chunks, START, STOP
-    # COMMAND + TELEMETRY a sample, an ACK per control frame, TORQUE on and off, STOP
-    assert ln["received"] == 2 * T + chunks + 2 + 3
+    # COMMAND + TELEMETRY a sample, an ACK per control frame, TORQUE on and off, STOP; and
+    # a hold TELEMETRY whenever this host took over 2 periods for a sample (a loaded
+    # machine: 4 in one CI run, 11 beside a golden verify; the commands stay the same)
+    assert ln["received"] == 2 * T + chunks + 2 + 3 + ln["hold_telemetry"], ln
+    assert ln["hold_telemetry"] <= 0.05 * T, ln
     assert ln["rejected"] == {"crc": 0, "length": 0, "type": 0} and ln["device_rejected"] == 0
     assert ln["stale_commands"] == 0 and ln["retransmits"] == 0
     assert (ln["torque_off"], ln["device_stops"], ln["restarts"]) == (1, 1, 0)
