@@ -44,7 +44,7 @@ from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import settle
 from nlsoft_min.model import ARCHITECTURES, load_model
 from nlsoft_min.plant import PlantParams, SoftActuator
-from nlsoft_min.trajectories import check_length, make
+from nlsoft_min.trajectories import make_within
 
 ROOT = Path(__file__).resolve().parent.parent  # the repository
 MICROPYTHON_DIR = ROOT / "micropython"
@@ -111,13 +111,7 @@ def path_doc(model, name, neutral_mm, u0_rad, seconds=None, neutral_from="twin")
     """path.json's content (main.ReferencePath) and, as points_mm (T, 3) [mm], the points
     that board_path_files writes to points_file: the path ``name`` around neutral_mm (3,)
     [mm], started at u0_rad (2,) [rad]; InputError if it leaves the model's output range."""
-    check_length(name, seconds, MAX_PATH_POINTS)  # before building it
-    try:
-        path = make(name, neutral_mm, seconds)
-    except InputError:  # an unknown name or a bad CSV file, already one line
-        raise
-    except ValueError as e:  # a bad neutral point or length
-        raise InputError(f"path {name!r}: {e}") from None
+    path = make_within(name, neutral_mm, seconds, MAX_PATH_POINTS)
     lo, hi = model.y_offset - model.y_scale, model.y_offset + model.y_scale  # (3,) [mm]
     moved_by = "--neutral-mm" if neutral_from == MEASURED else "--u0-deg"  # the neutral point
     for what, y, hint in (("neutral point", np.asarray(neutral_mm, float)[None, :], moved_by),

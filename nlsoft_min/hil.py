@@ -45,7 +45,7 @@ from nlsoft_min.deploy import board_model
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import check_scored, rmse_mm, run_path, settle
 from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
-from nlsoft_min.trajectories import RAMP_S, check_length, make
+from nlsoft_min.trajectories import RAMP_S, make_within
 
 MICROPYTHON_DIR = Path(__file__).resolve().parent.parent / "micropython"
 RATE_HZ = 1.0 / DT_S  # the rig's 120 Hz
@@ -382,8 +382,7 @@ def run(session: Session, weights_file, path_name="eight", seconds=None, seed=0,
     config = config if config is not None else ControllerConfig()
     params = PlantParams()
     plant, obs, neutral = _settled_twin(params, seed)
-    check_length(path_name, seconds, BOARD_MAX_POINTS, "the board's upload")
-    path = make(path_name, neutral, seconds)
+    path = make_within(path_name, neutral, seconds, BOARD_MAX_POINTS, "the board's upload")
     T = len(path.positions_mm) - 1
     check_scored(T, path.dt_s)  # before the board is sent anything
     max_raw = plant.calibration_max[0]  # (w,) [counts]
@@ -500,7 +499,8 @@ def hil(port_name, simulate_device, weights_file, path_name="eight", seconds=Non
         raise InputError(f"--rate {rate_hz:g}: must be 0 (as fast as the board answers) or "
                          f"{MIN_RATE_HZ:g} Hz or more (the board stops after 0.5 s without "
                          "sensors)")
-    check_length(path_name, seconds, BOARD_MAX_POINTS, "the board's upload")
+    # before the device starts: the path's length does not depend on its neutral point
+    make_within(path_name, np.zeros(3), seconds, BOARD_MAX_POINTS, "the board's upload")
     bridge = device = None
     try:
         if simulate_device:

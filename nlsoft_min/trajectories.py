@@ -281,19 +281,22 @@ def make(name_or_file, neutral_mm, seconds=None) -> Path:
                      "file")
 
 
-def check_length(name_or_file, seconds, most_points, taker="the board") -> None:
-    """InputError unless make(name_or_file, ., seconds) has 2 .. most_points points, the
-    most ``taker`` holds; a long --seconds is refused before the path is built."""
+def make_within(name_or_file, neutral_mm, seconds, most_points, taker="the board") -> Path:
+    """make(name_or_file, neutral_mm, seconds), or InputError unless it has 2 .. most_points
+    points, the most ``taker`` holds; a long --seconds is refused before anything is built
+    (a huge one would not fit in memory)."""
     most_s = most_points * DT_S
     if seconds is not None and seconds > most_s:
         raise InputError(f"--seconds {seconds:g}: {taker} takes paths of up to {most_s:.4g} s "
                          f"({most_points} points)")
     try:
-        T = len(make(name_or_file, np.zeros(3), seconds).positions_mm)
+        path = make(name_or_file, neutral_mm, seconds)
     except InputError:  # an unknown name or a bad CSV file, already one line
         raise
-    except ValueError as e:  # a bad length
+    except ValueError as e:  # a bad neutral point or length
         raise InputError(f"path {str(name_or_file)!r}: {e}") from None
+    T = len(path.positions_mm)
     if not 2 <= T <= most_points:
         raise InputError(f"path {str(name_or_file)!r}: {T} points; {taker} takes 2 to "
                          f"{most_points} ({most_s:.4g} s): check --seconds or the file's t")
+    return path
