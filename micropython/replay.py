@@ -87,11 +87,18 @@ def _worst(u, doc):
 
 
 def _report(path, doc, u, u_step, total_us):
-    """One JSON line: the free replay's and the per-step replay's max |du| [rad]."""
-    print(json.dumps({"file": path.split("/")[-1], "model": doc["model"], "mode": doc["mode"],
-                      "steps": len(u), "max_abs_du_rad": _worst(u, doc),
-                      "step_max_abs_du_rad": _worst(u_step, doc),
-                      "step_ms": total_us / 1000.0 / max(len(u), 1), "backend": NAME}))
+    """One JSON line: the free replay's max |du| [rad] and mean step time, the per-step
+    replay's max |du| [rad], each if it was run (None: not)."""
+    line = {"file": path.split("/")[-1], "model": doc["model"], "mode": doc["mode"],
+            "backend": NAME}
+    if u is not None:
+        line["steps"] = len(u)
+        line["max_abs_du_rad"] = _worst(u, doc)
+        line["step_ms"] = total_us / 1000.0 / max(len(u), 1)
+    if u_step is not None:
+        line["steps"] = len(u_step)
+        line["step_max_abs_du_rad"] = _worst(u_step, doc)
+    print(json.dumps(line))
 
 
 def _load(path):
@@ -111,27 +118,32 @@ def main(paths, steps=None):
         _report(path, doc, u, u_step, total_us)
 
 
-async def main_async(paths, steps=None):
+async def main_async(paths, steps=None, parts=("free", "step")):
     """MicroPython's WebAssembly build: the same, as an asyncio task that hands control
     back to JavaScript every COLLECT_EVERY steps, the only moment its garbage collector
-    runs (without it the heap fills within an episode)."""
+    runs (without it the heap fills within an episode). ``parts`` chooses the free
+    replay, the per-step one or both (two interpreters can run one each)."""
     import asyncio
     import gc
 
     for path in paths:
         doc = _load(path)
-        u, u_step, total_us = [], [], 0
-        for u_k, dt_us in steps_of(doc, steps):
-            u.append(u_k)
-            total_us += dt_us
-            if len(u) % COLLECT_EVERY == 0:
-                gc.collect()
-                await asyncio.sleep(COLLECT_S)
-        for u_k, _ in steps_of(doc, steps, recorded_state=True):
-            u_step.append(u_k)
-            if len(u_step) % COLLECT_EVERY == 0:
-                gc.collect()
-                await asyncio.sleep(COLLECT_S)
+        u, u_step, total_us = None, None, 0
+        if "free" in parts:
+            u = []
+            for u_k, dt_us in steps_of(doc, steps):
+                u.append(u_k)
+                total_us += dt_us
+                if len(u) % COLLECT_EVERY == 0:
+                    gc.collect()
+                    await asyncio.sleep(COLLECT_S)
+        if "step" in parts:
+            u_step = []
+            for u_k, _ in steps_of(doc, steps, recorded_state=True):
+                u_step.append(u_k)
+                if len(u_step) % COLLECT_EVERY == 0:
+                    gc.collect()
+                    await asyncio.sleep(COLLECT_S)
         _report(path, doc, u, u_step, total_us)
 
 

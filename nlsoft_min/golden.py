@@ -290,24 +290,27 @@ def _micropython_cpython(files, steps):
 def _micropython_mp(files, steps):
     """Replay through micropython/nlsoft under the real MicroPython: {file name: result}.
 
-    One interpreter per file (a fresh heap, as on a board), as many at once as there
-    are cores.
+    One interpreter per file and part, the free replay or the per-step one (a fresh
+    heap, as on a board), as many at once as there are cores.
     """
     board = mpvm.board_files(MICROPYTHON_DIR / "nlsoft", "/board/nlsoft")
     board["/board/replay.py"] = (MICROPYTHON_DIR / "replay.py").read_text()
 
-    def one(f):
+    def one(job):
+        f, part = job
         vm_files = dict(board)
         vm_files[f"/golden/{Path(f).name}"] = Path(f).read_text()
         code = ("import asyncio, replay\nasyncio.create_task(replay.main_async("
-                f"[{f'/golden/{Path(f).name}'!r}], {steps!r}))\n")
+                f"[{f'/golden/{Path(f).name}'!r}], {steps!r}, ({part!r},)))\n")
         return _results(mpvm.run(code, vm_files, heap_bytes=REPLAY_HEAP_BYTES,
                                  timeout_s=3600.0))
 
     results = {}
+    jobs = [(f, part) for f in files for part in ("free", "step")]
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        for part in pool.map(one, files):
-            results.update(part)
+        for lines in pool.map(one, jobs):
+            for name, line in lines.items():
+                results.setdefault(name, {}).update(line)
     return results
 
 

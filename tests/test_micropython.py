@@ -59,7 +59,14 @@ C = A.copy()
 C[:, 1:3] += np.ones((2, 2))
 C[0] = v
 Z = np.zeros((2, 3)) + v
+D = np.zeros((3, 4))
+D[1:3, 1:3] = np.ones((2, 2)) * 3.0
+D[:, ::3] = -1.0
 out = {
+    "scalars": (A * 2.5 - 0.5 + 1.5).tolist(), "sdiv": (A / 4.0).tolist(),
+    "sdiv0": [repr(x) for x in (np.array([1.0, -1.0, 0.0]) / 0.0).tolist()],
+    "block": A[:, 1:3].tolist(), "strided": A[:, ::2].tolist(), "rev": v[::-1].tolist(),
+    "D": D.tolist(), "dot_sparse": np.dot(np.array([[0.0, 0.0, 2.0]]), A.T).tolist(),
     "dot22": np.dot(A, B).tolist(), "dot21": np.dot(A, v).tolist(), "dot11": np.dot(v, v),
     "dot12": np.dot(np.array([1.0, 2.0]), A).tolist(),
     "bcast": (A * v + 1.0 - v / 2.0).tolist(), "rsub": (1.0 - A).tolist(),

@@ -10,6 +10,10 @@ round-off (sums are taken in a different order).
 
 It is slow, about 1 us per multiply-add under MicroPython on a PC, so a control step
 takes tenths of a second on a board: a ulab firmware is the fast path (docs/esp32.md).
+Hence the hot paths are written for MicroPython's interpreter, as measured under it:
+elementwise loops index their lists (a comprehension over ``zip`` builds a tuple per
+element, 2.5 times slower), a float operand is used as it is (not a list of copies,
+3.5 times faster), one element is read or written without the general index path.
 """
 
 import math
@@ -136,29 +140,53 @@ class ndarray:
         return rows, cols, shape
 
     def __getitem__(self, key):
+        if type(key) is int and len(self.shape) == 1 and 0 <= key < self.shape[0]:
+            return self.data[key]  # the solver's scalar loops: skip the general path
+        if type(key) is tuple and len(key) == 2 and type(key[0]) is int \
+                and type(key[1]) is int and len(self.shape) == 2:
+            r, c = self.shape
+            i, j = key
+            if 0 <= i < r and 0 <= j < c:
+                return self.data[i * c + j]
         rows, cols, shape = self._index(key)
         d = self.data
         if cols is None:
             values = [d[i] for i in rows]
+        elif _contiguous(cols):  # a block of columns: slice each row of the flat list
+            c, j0, j1 = self.shape[1], cols[0], cols[-1] + 1
+            values = []
+            for i in rows:
+                values.extend(d[i * c + j0:i * c + j1])
         else:
             c = self.shape[1]
-            if len(cols) == c:  # whole rows: slice the flat list
-                values = []
-                for i in rows:
-                    values.extend(d[i * c:(i + 1) * c])
-            else:
-                values = [d[i * c + j] for i in rows for j in cols]
+            values = [d[i * c + j] for i in rows for j in cols]
         if shape == ():
             return values[0]
         return ndarray(values, shape)
 
     def __setitem__(self, key, value):
+        if type(value) is float:  # a scalar into one element: skip the general path
+            if type(key) is int and len(self.shape) == 1 and 0 <= key < self.shape[0]:
+                self.data[key] = value
+                return
+            if type(key) is tuple and len(key) == 2 and type(key[0]) is int \
+                    and type(key[1]) is int and len(self.shape) == 2:
+                r, c = self.shape
+                i, j = key
+                if 0 <= i < r and 0 <= j < c:
+                    self.data[i * c + j] = value
+                    return
         rows, cols, shape = self._index(key)
         values = _broadcast_to(value, shape)
         d = self.data
         if cols is None:
             for q, i in enumerate(rows):
                 d[i] = values[q]
+            return
+        if _contiguous(cols):  # a block of columns: assign each row's slice
+            c, j0, w = self.shape[1], cols[0], len(cols)
+            for q, i in enumerate(rows):
+                d[i * c + j0:i * c + j0 + w] = values[q * w:(q + 1) * w]
             return
         c, q = self.shape[1], 0
         for i in rows:
@@ -168,34 +196,46 @@ class ndarray:
 
     # ------------------------------------------------------------- arithmetic
     def __add__(self, other):
+        if type(other) is float:
+            return ndarray([x + other for x in self.data], self.shape)
         a, b, shape = _pair(self, other)
-        return ndarray([x + y for x, y in zip(a, b)], shape)
+        return ndarray([a[i] + b[i] for i in range(len(a))], shape)
 
     def __radd__(self, other):
         return self.__add__(other)
 
     def __sub__(self, other):
+        if type(other) is float:
+            return ndarray([x - other for x in self.data], self.shape)
         a, b, shape = _pair(self, other)
-        return ndarray([x - y for x, y in zip(a, b)], shape)
+        return ndarray([a[i] - b[i] for i in range(len(a))], shape)
 
     def __rsub__(self, other):
+        if type(other) is float:
+            return ndarray([other - x for x in self.data], self.shape)
         a, b, shape = _pair(self, other)
-        return ndarray([y - x for x, y in zip(a, b)], shape)
+        return ndarray([b[i] - a[i] for i in range(len(a))], shape)
 
     def __mul__(self, other):
+        if type(other) is float:
+            return ndarray([x * other for x in self.data], self.shape)
         a, b, shape = _pair(self, other)
-        return ndarray([x * y for x, y in zip(a, b)], shape)
+        return ndarray([a[i] * b[i] for i in range(len(a))], shape)
 
     def __rmul__(self, other):
         return self.__mul__(other)
 
     def __truediv__(self, other):
+        if type(other) is float and other != 0.0:
+            return ndarray([x / other for x in self.data], self.shape)
         a, b, shape = _pair(self, other)
-        return ndarray([_div(x, y) for x, y in zip(a, b)], shape)
+        return ndarray([a[i] / b[i] if b[i] != 0.0 else _div(a[i], b[i])
+                        for i in range(len(a))], shape)
 
     def __rtruediv__(self, other):
         a, b, shape = _pair(self, other)
-        return ndarray([_div(y, x) for x, y in zip(a, b)], shape)
+        return ndarray([b[i] / a[i] if a[i] != 0.0 else _div(b[i], a[i])
+                        for i in range(len(a))], shape)
 
     def __neg__(self):
         return ndarray([-x for x in self.data], self.shape)
@@ -263,6 +303,11 @@ def _axis(key, n):
     if not 0 <= i < n:
         raise IndexError("index %d is out of bounds for axis with size %d" % (key, n))
     return [i], True
+
+
+def _contiguous(indices):
+    """Whether ``indices`` (from ``_axis``: increasing or decreasing) are consecutive."""
+    return len(indices) > 0 and indices[-1] - indices[0] + 1 == len(indices)
 
 
 def _as2d(shape):
@@ -391,27 +436,25 @@ def dot(a, b):
     if len(a.shape) == 1 and len(b.shape) == 1:
         if a.shape != b.shape:
             raise ValueError("shapes %r and %r not aligned" % (a.shape, b.shape))
-        acc = 0.0
-        for x, y in zip(a.data, b.data):
-            acc += x * y
+        acc, x, y = 0.0, a.data, b.data
+        for k in range(len(x)):
+            acc += x[k] * y[k]
         return acc
     ar, ac = (1, a.shape[0]) if len(a.shape) == 1 else a.shape
     br, bc = (b.shape[0], 1) if len(b.shape) == 1 else b.shape
     if ac != br:
         raise ValueError("shapes %r and %r not aligned" % (a.shape, b.shape))
     A, B = a.data, b.data
-    rows_b = [B[k * bc:(k + 1) * bc] for k in range(br)]
+    cols = [B[j::bc] for j in range(bc)]  # B's columns: the inner loop runs along lists
     out = []
     for i in range(ar):
-        acc = [0.0] * bc
         row = A[i * ac:(i + 1) * ac]
-        for k in range(ac):
-            x = row[k]
-            if x != 0.0:  # the selection matrices are mostly zeros
-                bk = rows_b[k]
-                for j in range(bc):
-                    acc[j] += x * bk[j]
-        out.extend(acc)
+        nonzero = [k for k in range(ac) if row[k] != 0.0]  # selection matrices: mostly 0
+        for col in cols:
+            acc = 0.0  # sum over k of A[i, k] B[k, j], in the order of k
+            for k in nonzero:
+                acc += row[k] * col[k]
+            out.append(acc)
     if len(a.shape) == 1:
         shape = (bc,)
     elif len(b.shape) == 1:
