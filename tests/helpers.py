@@ -1,6 +1,14 @@
 """Helpers shared by the test modules (pytest puts tests/ on sys.path)."""
 
+import pytest
+
 from nlsoft_min.model import N_OUTPUTS, RecursiveModel
+
+# The suite runs on every core (pytest-xdist, pyproject.toml's addopts). Tests that keep
+# real time (a paced HIL run at 120 Hz) or use every core themselves (the MicroPython
+# golden replays) carry this mark: they run one after another on one worker, so none of
+# them shares the machine with another of them.
+ONE_AT_A_TIME = pytest.mark.xdist_group("one_at_a_time")
 
 
 def random_model(arch, rng, seed, y_scale_mm=(5.0, 20.0), carry_state=False):

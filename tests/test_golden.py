@@ -19,6 +19,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import ONE_AT_A_TIME
 
 from nlsoft_min import golden
 from nlsoft_min.derivatives import MODES
@@ -91,6 +92,7 @@ def test_nlsoft_min_and_the_port_under_cpython_agree_bit_for_bit(tmp_path):
         assert episode["step_max_abs_du_rad"] == {"nlsoft_min": 0.0,
                                                   "micropython-cpython": 0.0}, name
 
+@ONE_AT_A_TIME  # one interpreter per core
 def test_the_port_under_micropython_replays_every_episode():
     report = golden.verify(FILES, steps=MP_STEPS, runtimes=("micropython-mp",), float32=False)
     for name, episode in report["episodes"].items():
@@ -102,6 +104,7 @@ def test_the_port_under_micropython_replays_every_episode():
         assert du <= golden.TOLERANCE_RAD, (name, du)
 
 
+@ONE_AT_A_TIME  # one interpreter per core
 def test_the_port_under_micropython_replays_a_whole_episode():
     report = golden.verify([golden.GOLDEN_DIR / MP_FULL], runtimes=("micropython-mp",),
                            float32=False)
