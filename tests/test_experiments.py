@@ -112,10 +112,17 @@ def test_robustness_ratios():
     assert doc["variants"][0]["rmse_mm"]["mean"] != doc["nominal"]["mean"]
 
 
-def test_disturb_compares_closed_and_open_loop():
+@pytest.fixture(scope="module")
+def gru_disturbed():
+    """The GRU's disturbance experiment with its defaults, seed 0 (two tests read it)."""
+    return experiments.disturb(load_model("weights/gru.json"), seed=0)
+
+
+@pytest.mark.xdist_group("gru_disturbed")  # one worker: the fixture runs once
+def test_disturb_compares_closed_and_open_loop(gru_disturbed):
     from nlsoft_min.experiments import EM_WINDOW_S, LOAD_WINDOW_S, disturb
     model = load_model("weights/gru.json")
-    doc = disturb(model, seed=0)
+    doc = gru_disturbed
     runs = doc["runs"]
     base, closed, open_ = runs["undisturbed"], runs["closed"], runs["open"]
     a, b = (int(round(t * 120)) for t in LOAD_WINDOW_S)
@@ -143,15 +150,15 @@ def test_disturb_compares_closed_and_open_loop():
         disturb(model, load_g=-5.0)
 
 
-def test_the_disturbance_settings_reject_the_load_without_chatter():
+@pytest.mark.xdist_group("gru_disturbed")
+def test_the_disturbance_settings_reject_the_load_without_chatter(gru_disturbed):
     """Q = DISTURB_Q (y0 all but free, as the authors' FC script) and Lambda = DISTURB_LAM:
     FC's and the GRU's closed loops keep y2 within half its open-loop drop, and the GRU's
     y2 ripples while loaded less than twice as much as unloaded. With the tracking
     Lambda = 1000 it chatters: more than four times."""
     from nlsoft_min.experiments import DISTURB_LAM, DISTURB_Q, disturb
-    docs = {}
-    for name in ("fc", "gru"):
-        doc = docs[name] = disturb(load_model(f"weights/{name}.json"), seed=0)
+    docs = {"fc": disturb(load_model("weights/fc.json"), seed=0), "gru": gru_disturbed}
+    for name, doc in docs.items():
         assert doc["Q"] == list(DISTURB_Q) and doc["Lam"] == list(DISTURB_LAM)
         assert doc["rejection_ratio"] <= 0.5 and doc["faults"] == 0, (name, doc)
         c = doc["y2_change_mm"]
