@@ -4,9 +4,10 @@ The recording closed the loop on the twin with nlsoft_min; here the recorded sen
 and references go through this port's controller and its commands are compared with
 the recorded ones. ``nlsoft-min golden verify`` runs it under CPython
 (``python3 replay.py FILE ... [--steps K]``, backend numpy) and under the MicroPython
-interpreter (``replay.main_async([...])`` as an asyncio task, backend purenp). Each file gives one JSON line:
-file, model, mode, steps, max_abs_du_rad (free replay), step_max_abs_du_rad (each
-step from the recorded state), step_ms (mean per control step), backend.
+interpreter (``replay.main_async([...], steps, parts)`` as an asyncio task, backend
+purenp; ``parts`` "free", "step" or both). Each file gives one JSON line: file, model,
+mode, backend, steps, and of the parts run max_abs_du_rad and step_ms (free replay:
+mean per control step), step_max_abs_du_rad (each step from the recorded state).
 Not copied to the board (``nlsoft-min deploy``).
 """
 

@@ -311,7 +311,8 @@ def _micropython_mp(files, steps):
         for lines in pool.map(one, jobs):
             for name, line in lines.items():
                 results.setdefault(name, {}).update(line)
-    return results
+    both = ("max_abs_du_rad", "step_max_abs_du_rad")  # a file missing a part is missing
+    return {name: r for name, r in results.items() if all(k in r for k in both)}
 
 
 def _results(stdout: str) -> dict:

@@ -6,8 +6,9 @@ from nlsoft_min.model import N_OUTPUTS, RecursiveModel
 
 # The suite runs on every core (pytest-xdist, pyproject.toml's addopts). Tests that keep
 # real time (a paced HIL run at 120 Hz) or use every core themselves (the MicroPython
-# golden replays) carry this mark: they run one after another on one worker, so none of
-# them shares the machine with another of them.
+# golden replays, footprint) carry this mark: they run one after another on one worker,
+# so none of them overlaps another of them; the other workers go on with other tests
+# meanwhile (the full suite passed so on two cores).
 ONE_AT_A_TIME = pytest.mark.xdist_group("one_at_a_time")
 
 

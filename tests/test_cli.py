@@ -38,6 +38,7 @@ def test_collect_writes_the_documented_csv(tmp_path):
     assert len(ds) == 7200 and "collect: 100%" in result.stderr
 
 
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_train_writes_weights_and_a_json_report(log_csv, tmp_path):
     out = tmp_path / "gru.json"
     result = run("train", "--model", "gru", "--data", log_csv, "--folds", 2, "--epochs", 2,
@@ -57,12 +58,14 @@ def test_train_writes_weights_and_a_json_report(log_csv, tmp_path):
     assert "one step" in evaluated.stderr and "free run" in evaluated.stderr
 
 
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_unknown_model_name(log_csv, tmp_path):
     assert_clean_error(run("train", "--model", "rnn", "--data", log_csv, "--out",
                            tmp_path / "x.json"), "rnn", "fc, gru, lstm")
 
 
 @pytest.mark.parametrize("case", ["missing column", "wrong type", "nan", "empty", "absent"])
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_bad_csv_is_reported_and_nothing_is_overwritten(case, log_csv, tmp_path):
     lines = log_csv.read_text().splitlines()
     bad = tmp_path / "bad.csv"
@@ -155,6 +158,7 @@ def test_bad_load_masses(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_a_report_path_in_a_missing_folder_is_refused_before_any_work(log_csv, tmp_path):
     weights = tmp_path / "mine.json"
     weights.write_text("my weights")  # must survive the refused command
@@ -186,6 +190,7 @@ def test_json_to_stdout_is_the_json_alone():
     assert "eight: RMSE" in result.stderr
 
 
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_evaluate_keeps_two_files_of_one_architecture_apart(log_csv, tmp_path):
     from nlsoft_min.cli import WEIGHTS_DIR
     from nlsoft_min.model import RecursiveModel, save_model
@@ -237,6 +242,7 @@ def test_plant_settings_out_of_range_are_refused(setting, fragment):
                        fragment)
 
 
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_too_little_data_names_the_file_and_the_option(log_csv, tmp_path):
     lines = log_csv.read_text().splitlines()
     tiny = tmp_path / "tiny.csv"
@@ -259,6 +265,7 @@ def test_a_zero_horizon_names_the_option():
     assert_clean_error(run("track", "--horizon", 0), "--horizon 0")
 
 
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_outputs_that_cannot_be_written_are_refused_first(log_csv, tmp_path):
     assert_clean_error(run("track", "--json", tmp_path), "--json", "is a folder")
     assert_clean_error(run("hil", "--simulate-device", "--csv", "-", "--json", "-"),
@@ -270,6 +277,7 @@ def test_outputs_that_cannot_be_written_are_refused_first(log_csv, tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
 def test_too_many_folds_are_refused_before_training(log_csv, tmp_path):
     lines = log_csv.read_text().splitlines()
     small = tmp_path / "small.csv"

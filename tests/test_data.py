@@ -313,6 +313,7 @@ def collected():
     return data.collect(2, seed=3, log=lines.append), lines
 
 
+@pytest.mark.xdist_group("data_module_fixtures")  # computed once
 def test_collect_shapes_episodes_and_progress(collected):
     d, lines = collected
     T = 7200
@@ -330,6 +331,7 @@ def test_collect_shapes_episodes_and_progress(collected):
     assert lines[3] == f"collect: 40% ({4 * T // 10}/{T} steps)"
 
 
+@pytest.mark.xdist_group("data_module_fixtures")  # computed once
 def test_collect_time_alignment(collected):
     d, _ = collected
     p = PlantParams()
@@ -342,12 +344,14 @@ def test_collect_time_alignment(collected):
     np.testing.assert_array_equal(d.position_mm[[0, 7200]], obs.position_mm)
 
 
+@pytest.mark.xdist_group("data_module_fixtures")  # computed once
 def test_collect_deterministic_per_seed(collected):
     d, _ = collected
     again = data.collect(2, seed=3)
     assert_datasets_close(again, d, dict.fromkeys(FIELDS, 0.0))
 
 
+@pytest.mark.xdist_group("data_module_fixtures")  # computed once
 def test_collect_with_loads_hangs_them_per_repeat(collected):
     d, _ = collected
     p = PlantParams()

@@ -70,6 +70,7 @@ def synthetic_result(run):
             "runs": {"closed": closed, "open": opened, "undisturbed": run}}
 
 
+@pytest.mark.xdist_group("figures_module_fixtures")  # computed once
 def test_tracking_3d_writes_a_png(run, tmp_path):
     out = figures.tracking_3d(run, tmp_path / "track.png", title="GRU, Eight")
     assert out == tmp_path / "track.png"
@@ -77,6 +78,7 @@ def test_tracking_3d_writes_a_png(run, tmp_path):
     assert no_temporaries(tmp_path) == []
 
 
+@pytest.mark.xdist_group("figures_module_fixtures")  # computed once
 def test_disturbance_writes_a_png(run, tmp_path):
     out = figures.disturbance(synthetic_result(run), str(tmp_path / "disturb.png"))
     assert out == tmp_path / "disturb.png"
@@ -95,11 +97,13 @@ def test_hysteresis_loop_rejects_a_bad_period(tmp_path, period_s):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.xdist_group("figures_module_fixtures")  # computed once
 def test_predictions_writes_a_png(gru, twin_dataset, tmp_path):
     out = figures.predictions(gru, twin_dataset, tmp_path / "pred.png", seconds=1.0)
     assert_png(out)
 
 
+@pytest.mark.xdist_group("figures_module_fixtures")  # computed once
 def test_predictions_rejects_a_dataset_too_short(gru, twin_dataset, tmp_path):
     short = Dataset(twin_dataset.t_s[:2], twin_dataset.u_rad[:2], twin_dataset.sensors[:2],
                     twin_dataset.position_mm[:2])
@@ -114,6 +118,7 @@ def test_pyplot_without_matplotlib_raises_input_error(monkeypatch):
         figures._pyplot()
 
 
+@pytest.mark.xdist_group("figures_module_fixtures")  # computed once
 def test_missing_folder_raises_and_writes_nothing(run, tmp_path):
     target = tmp_path / "missing" / "track.png"
     with pytest.raises(InputError, match="does not exist"):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ONE_AT_A_TIME
 
 from nlsoft_min import cli, controller, footprint, golden, model
 from nlsoft_min.derivatives import MODES
@@ -113,6 +114,7 @@ def test_weights_are_four_bytes_per_parameter_and_fit_flash():
     assert [r["n_params"] for r in footprint.weights_report().values()] == [243, 468, 548]
 
 
+@ONE_AT_A_TIME  # the report's run: one interpreter per core, once
 def test_report_has_every_model_and_mode_with_numbers(report):
     doc, printed = report
     assert set(doc["models"]) == set(MODELS)
@@ -128,6 +130,7 @@ def test_report_has_every_model_and_mode_with_numbers(report):
     assert "ESP32" in doc["not_measured"][0] and "ulab" in doc["not_measured"][1]
 
 
+@ONE_AT_A_TIME  # the report's run: one interpreter per core, once
 def test_mpy_is_smaller_than_the_source(report):
     mpy = report[0]["mpy"]
     sources = {p.stem for p in (ROOT / "micropython" / "nlsoft").glob("*.py")}
@@ -137,6 +140,7 @@ def test_mpy_is_smaller_than_the_source(report):
     assert all(0 < m["mpy_bytes"] < m["py_bytes"] for m in mpy["modules"].values())
 
 
+@ONE_AT_A_TIME  # the report's run: one interpreter per core, once
 def test_micropython_heap_per_step_measured(report):
     doc = report[0]
     assert doc["host"]["micropython_backend"] == "purenp"
@@ -151,6 +155,7 @@ def test_micropython_heap_per_step_measured(report):
             assert r["ulab_heap_per_step_estimate_bytes"] >= least
 
 
+@ONE_AT_A_TIME  # the report's run: one interpreter per core, once
 def test_port_counts_equal_nlsoft_min_counts(report):
     """The mirror contract, in numbers: the port makes the same array calls."""
     doc = report[0]
@@ -165,6 +170,7 @@ def test_port_counts_equal_nlsoft_min_counts(report):
         assert {k: v for k, v in host.items() if k != "ulab_bytes"} == port["counts"]
 
 
+@ONE_AT_A_TIME  # the report's run: one interpreter per core, once
 def test_stencil_costs_more_multiply_adds_than_backprop(report):
     for name, modes in report[0]["models"].items():
         assert (modes["stencil"]["counts"]["dot_macs"]

@@ -66,6 +66,7 @@ out = {
     "scalars": (A * 2.5 - 0.5 + 1.5).tolist(), "sdiv": (A / 4.0).tolist(),
     "sdiv0": [repr(x) for x in (np.array([1.0, -1.0, 0.0]) / 0.0).tolist()],
     "block": A[:, 1:3].tolist(), "strided": A[:, ::2].tolist(), "rev": v[::-1].tolist(),
+    "rev2": A[:, ::-1].tolist(), "col": A[:, 2].tolist(),
     "D": D.tolist(), "dot_sparse": np.dot(np.array([[0.0, 0.0, 2.0]]), A.T).tolist(),
     "dot22": np.dot(A, B).tolist(), "dot21": np.dot(A, v).tolist(), "dot11": np.dot(v, v),
     "dot12": np.dot(np.array([1.0, 2.0]), A).tolist(),

@@ -102,6 +102,7 @@ def small_twin_data():
     return data.collect(3, seed=11)
 
 
+@pytest.mark.xdist_group("train_module_fixtures")  # computed once
 def test_training_learns_the_twin(small_twin_data):
     """A short run of both stages reaches sub-millimetre one-step error on held-out data."""
     X, Y, t_index = data.windows(small_twin_data, 2, 2)
@@ -119,6 +120,7 @@ def test_training_learns_the_twin(small_twin_data):
     assert res["rollout_l2_mm"] < 0.1 * untrained["rollout_l2_mm"], (res, untrained)
 
 
+@pytest.mark.xdist_group("train_module_fixtures")  # computed once
 def test_train_report_has_the_promised_keys(small_twin_data):
     cfg = TrainConfig(epochs=2, rollout_fresh_steps=6, rollout_held_steps=3, rollout_epochs=1,
                        max_samples_per_epoch=5000)

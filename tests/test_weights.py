@@ -26,6 +26,7 @@ def results(fresh_twin):
 
 
 @pytest.mark.parametrize("name", list(ACCEPTANCE_L2_MM))
+@pytest.mark.xdist_group("weights_module_fixtures")  # computed once
 def test_shipped_weights_are_valid_and_small(name, results):
     model, _ = results[name]
     assert model.architecture == name
@@ -37,6 +38,7 @@ def test_shipped_weights_are_valid_and_small(name, results):
 
 @pytest.mark.parametrize("name", list(ACCEPTANCE_L2_MM))
 @pytest.mark.parametrize("key", ["l2_mm", "rollout_l2_mm", "free_run_l2_mm"])
+@pytest.mark.xdist_group("weights_module_fixtures")  # computed once
 def test_shipped_weights_keep_their_reported_accuracy(name, key, results):
     model, res = results[name]
     reported = model.provenance[key]
@@ -46,6 +48,7 @@ def test_shipped_weights_keep_their_reported_accuracy(name, key, results):
 
 
 @pytest.mark.parametrize("name", list(ACCEPTANCE_L2_MM))
+@pytest.mark.xdist_group("weights_module_fixtures")  # computed once
 def test_shipped_weights_meet_the_acceptance_bar(name, results):
     model, res = results[name]
     assert model.provenance["l2_mm"]["mean"] <= ACCEPTANCE_L2_MM[name]

@@ -306,8 +306,9 @@ def _axis(key, n):
 
 
 def _contiguous(indices):
-    """Whether ``indices`` (from ``_axis``: increasing or decreasing) are consecutive."""
-    return len(indices) > 0 and indices[-1] - indices[0] + 1 == len(indices)
+    """Whether ``indices`` (from ``_axis``: a range's) increase by one, more than one of
+    them (one column is quicker element by element)."""
+    return len(indices) > 1 and indices[-1] - indices[0] + 1 == len(indices)
 
 
 def _as2d(shape):
