@@ -4,7 +4,7 @@ tests/golden/MODEL_MODE.json are closed-loop episodes of the NumPy controller on
 twin (regenerate: ``nlsoft-min golden record``). Here they are replayed through
 nlsoft_min and micropython/nlsoft under CPython in full, through the real MicroPython
 interpreter for the first MP_STEPS steps of every episode and the whole of one, and
-nlsoft_min in float32. The complete MicroPython replay of every episode takes 15 to 40
+nlsoft_min in float32. The complete MicroPython replay of every episode takes about 20
 minutes on two cores: ``nlsoft-min golden verify`` (docs/esp32.md has its result).
 
 Against the stored recordings the bound is golden.TOLERANCE_RAD: they were recorded on
@@ -25,8 +25,8 @@ from nlsoft_min import golden
 from nlsoft_min.derivatives import MODES
 
 FILES = [golden.GOLDEN_DIR / f"{m}_{mode}.json" for m in golden.MODELS for mode in MODES]
-MP_STEPS = 40  # MicroPython replays every episode this far in the suite (~1 min)
-MP_FULL = "gru_chain.json"  # and this one to its end (the shipped default, ~30 s)
+MP_STEPS = 40  # MicroPython replays every episode this far in the suite (213 s here)
+MP_FULL = "gru_chain.json"  # and this one to its end (the shipped default, 101 s here)
 
 
 @pytest.fixture(scope="module")
