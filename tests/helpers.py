@@ -4,11 +4,10 @@ import pytest
 
 from nlsoft_min.model import N_OUTPUTS, RecursiveModel
 
-# The suite runs on every core (pytest-xdist, pyproject.toml's addopts). Tests that keep
-# real time (a paced HIL run at 120 Hz) or use every core themselves (the MicroPython
-# golden replays, footprint) carry this mark: they run one after another on one worker,
-# so none of them overlaps another of them; the other workers go on with other tests
-# meanwhile (the full suite passed so on two cores).
+# The suite runs on every core (pytest-xdist, pyproject.toml's addopts). Tests that use
+# every core themselves (the MicroPython golden replays, footprint: one interpreter per
+# core) carry this mark: they run one after another on one worker, so no two of them
+# overlap. (Tests that keep real time are marked ``alone``: conftest.py.)
 ONE_AT_A_TIME = pytest.mark.xdist_group("one_at_a_time")
 
 

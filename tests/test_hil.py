@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from helpers import ONE_AT_A_TIME, write_board_file
+import pytest
+from helpers import write_board_file
 from test_esp32_app import (
     ADC_FULL,
     FAKE_MACHINE,
@@ -42,7 +43,7 @@ from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.experiments import rmse_mm, run_path
 from nlsoft_min.model import load_model
 
-pytestmark = ONE_AT_A_TIME  # paced runs: see helpers.ONE_AT_A_TIME
+pytestmark = pytest.mark.alone  # real-time runs: see conftest.py
 
 ROOT = Path(__file__).resolve().parent.parent
 GRU = ROOT / "weights" / "gru.json"
