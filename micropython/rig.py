@@ -254,8 +254,9 @@ class Storage:
         holding up to two copies at once (a path.f32 of 57.6 kB on a ~100 kB heap)."""
         import os
 
-        with open(self.path(name), "rb") as f:
-            data = bytearray(os.stat(self.path(name))[6])
+        path = self.path(name)
+        with open(path, "rb") as f:
+            data = bytearray(os.stat(path)[6])
             n = f.readinto(data)
             return data if n == len(data) else data[:n]
 

@@ -139,15 +139,23 @@ class ndarray:
         shape = (() if sq_r else (len(rows),)) + (() if sq_c else (len(cols),))
         return rows, cols, shape
 
-    def __getitem__(self, key):
-        if type(key) is int and len(self.shape) == 1 and 0 <= key < self.shape[0]:
-            return self.data[key]  # the solver's scalar loops: skip the general path
-        if type(key) is tuple and len(key) == 2 and type(key[0]) is int \
-                and type(key[1]) is int and len(self.shape) == 2:
-            r, c = self.shape
+    def _element(self, key):
+        """The flat index of the one element ``key`` names (an int in range on a 1-D
+        array, two on a 2-D one), else -1: the solver's scalar loops skip ``_index``."""
+        if type(key) is int:
+            if len(self.shape) == 1 and 0 <= key < self.shape[0]:
+                return key
+        elif type(key) is tuple and len(key) == 2 and len(self.shape) == 2:
             i, j = key
-            if 0 <= i < r and 0 <= j < c:
-                return self.data[i * c + j]
+            r, c = self.shape
+            if type(i) is int and type(j) is int and 0 <= i < r and 0 <= j < c:
+                return i * c + j
+        return -1
+
+    def __getitem__(self, key):
+        k = self._element(key)
+        if k >= 0:
+            return self.data[k]
         rows, cols, shape = self._index(key)
         d = self.data
         if cols is None:
@@ -165,17 +173,11 @@ class ndarray:
         return ndarray(values, shape)
 
     def __setitem__(self, key, value):
-        if type(value) is float:  # a scalar into one element: skip the general path
-            if type(key) is int and len(self.shape) == 1 and 0 <= key < self.shape[0]:
-                self.data[key] = value
+        if type(value) is float:  # a scalar into one element
+            k = self._element(key)
+            if k >= 0:
+                self.data[k] = value
                 return
-            if type(key) is tuple and len(key) == 2 and type(key[0]) is int \
-                    and type(key[1]) is int and len(self.shape) == 2:
-                r, c = self.shape
-                i, j = key
-                if 0 <= i < r and 0 <= j < c:
-                    self.data[i * c + j] = value
-                    return
         rows, cols, shape = self._index(key)
         values = _broadcast_to(value, shape)
         d = self.data
