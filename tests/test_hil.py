@@ -416,6 +416,13 @@ def pieces(garbage):
     return len([p for p in garbage.split(b"\x00") if p])
 
 
+# The paced runs' horizon: N = 3, the paper's ESP32 timings'. These tests are about the
+# link. At the default N = 12 the simulated board's step and the link took 4.3 ms median,
+# 6.4 ms p99 against the 6.25 ms reply window (measured on this 2-core host), so a slower
+# minute of the host missed samples the link had nothing to do with; at N = 3 2.3 ms, 3.2 ms.
+PACED_N = 3
+
+
 def hil_run(relay, seconds, seed, on_tick):
     """A paced HIL run through ``relay`` on the simulated device: (result, device alive
     at the end, the device's stderr)."""
@@ -423,7 +430,8 @@ def hil_run(relay, seconds, seed, on_tick):
     try:
         device.start()
         port = hil.SerialPort(relay.host_name)
-        result = hil.run(hil.Session(port), GRU, "eight", seconds, seed, ControllerConfig(),
+        result = hil.run(hil.Session(port), GRU, "eight", seconds, seed,
+                         ControllerConfig(N=PACED_N),
                          120.0, on_tick=lambda k, s: on_tick(k, s, device))
         port.close()
         alive = device.proc.poll() is None
