@@ -153,6 +153,8 @@ def read(path) -> dict:
         raise InputError(f"{path}: cannot read golden file ({e.strerror})") from None
     except ValueError as e:
         raise InputError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise InputError(f"{path}: not a golden file (JSON nested too deeply)") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise InputError(f"{path}: not an nlsoft-min golden file (no \"format\": \"{FORMAT}\")")
     for key in ("model", "mode", "config", "weights", "u0_rad", "y0_mm", "reference_mm",
@@ -175,11 +177,14 @@ def read(path) -> dict:
     for key, shape in shapes.items():
         try:
             a = np.array(doc[key], dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # ragged, text, a huge integer
             raise InputError(f"{path}: '{key}' is not an array of numbers") from None
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise InputError(f"{path}: '{key}' has shape {a.shape}, expected {shape} of "
-                             "finite numbers")
+        if a.shape != shape:
+            raise InputError(f"{path}: '{key}' has shape {a.shape}, expected {shape}")
+        if not np.all(np.isfinite(a)):
+            row = int(np.flatnonzero(~np.all(np.isfinite(a.reshape(len(a), -1)), axis=1))[0])
+            raise InputError(f"{path}: '{key}' holds a value that is not a finite number "
+                             f"(null, NaN or beyond float64) in row {row}")
     if doc.get("steps", T) != T:
         raise InputError(f"{path}: {T} recorded steps, but 'steps' says {doc['steps']}")
     return doc

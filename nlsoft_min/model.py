@@ -35,6 +35,11 @@ M_INPUTS, N_OUTPUTS, W_SENSORS = 2, 3, 11  # m, n, w of the paper
 FORMAT = "nlsoft-min-weights"
 FORMAT_VERSION = 1
 FLASH_LIMIT_BYTES = 2300  # the design limit: the paper's largest model is 2.22 kB
+# The board stores and computes every number of a weights file in float32: beyond its
+# largest value a number is inf there, and a scale below its smallest normal one
+# divides by (almost) zero; in float64 such files gave inf and NaN predictions.
+FLOAT32_MAX = 3.4028234663852886e38
+FLOAT32_TINY = 1.1754943508222875e-38
 
 # Each layer spec: (kind, units, activation); activation is None for recurrent layers.
 ARCHITECTURES = {
@@ -232,6 +237,8 @@ def load_model(path, dtype=np.float64) -> RecursiveModel:
         doc = json.loads(text, parse_constant=_reject_constant)
     except ValueError as e:
         raise InputError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise InputError(f"{path}: not a weights file (JSON nested too deeply)") from None
     return model_from_dict(doc, path, dtype)
 
 
@@ -250,15 +257,29 @@ def _need(doc, key, kind, where):
     return value
 
 
+def _is_numbers(value) -> bool:
+    """True for a number (not true/false) or nested lists of them: np.array would also
+    take text, null and booleans as weights."""
+    if isinstance(value, list):
+        for v in value:
+            if not _is_numbers(v):
+                return False
+        return True
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _array(value, shape, where, dtype):
+    if not _is_numbers(value):
+        raise InputError(f"{where}: not an array of numbers of shape {shape}")
     try:
         arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # ragged, or an integer beyond float
         raise InputError(f"{where}: not an array of numbers of shape {shape}") from None
     if arr.shape != tuple(shape):
         raise InputError(f"{where}: shape {arr.shape}, expected {tuple(shape)}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{where}: contains NaN or Inf")
+    if not np.all(np.abs(arr) <= FLOAT32_MAX):  # NaN too; JSON reads 1e400 as inf
+        raise InputError(f"{where}: a value beyond +/-{FLOAT32_MAX:.3g}, float32's range "
+                         "(the board's)")
     return np.array(arr, dtype=dtype)
 
 
@@ -283,8 +304,10 @@ def model_from_dict(doc, path, dtype=np.float64) -> RecursiveModel:
     p = _need(doc, "p", int, path)
     if p != input_size(n_d, d_d):
         raise InputError(f"{path}: p = {p} but n_d*m + d_d*n + w = {input_size(n_d, d_d)}")
-    model = RecursiveModel(arch, n_d, d_d, dtype=dtype,
-                           carry_state=bool(doc.get("carry_state", False)))
+    carry_state = doc.get("carry_state", False)
+    if not isinstance(carry_state, bool):
+        raise InputError(f"{path}: 'carry_state' must be true or false, got {carry_state!r}")
+    model = RecursiveModel(arch, n_d, d_d, dtype=dtype, carry_state=carry_state)
     layers = _need(doc, "layers", list, path)
     spec = ARCHITECTURES[arch]["layers"]
     if len(layers) != len(spec):
@@ -319,8 +342,9 @@ def model_from_dict(doc, path, dtype=np.float64) -> RecursiveModel:
                       ("y_scale_mm", N_OUTPUTS)):
         value = _need(norm, key, list, f"{path}: normalisation")
         arrays.append(_array(value, (size,), f"{path}: normalisation.{key}", dtype))
-    if np.any(arrays[1] <= 0) or np.any(arrays[3] <= 0):
-        raise InputError(f"{path}: normalisation scales must be positive")
+    if np.any(arrays[1] < FLOAT32_TINY) or np.any(arrays[3] < FLOAT32_TINY):
+        raise InputError(f"{path}: normalisation scales must be positive (at least "
+                         f"{FLOAT32_TINY:.3g}, float32's smallest normal number)")
     model.set_normalisation(*arrays)
     count = _need(doc, "n_params", int, path)
     if count != model.n_params:

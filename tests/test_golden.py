@@ -172,6 +172,10 @@ def _broken(doc, case):
             doc[key] = doc[key][:5]
     elif case == "bad weights":
         doc["weights"]["n_params"] += 1
+    elif case == "null sensor":
+        doc["sensors"][3][2] = None
+    elif case == "integer beyond float":
+        doc["u0_rad"][0] = 10**400
     return doc
 
 
@@ -183,6 +187,9 @@ def _broken(doc, case):
     ("text", "'sensors' must be a list"),
     ("cut down", "5 recorded steps, but 'steps' says 371"),
     ("bad weights", "b.json: weights"),
+    ("null sensor", "'sensors' holds a value that is not a finite number (null, NaN or beyond "
+                    "float64) in row 3"),
+    ("integer beyond float", "'u0_rad' is not an array of numbers"),
 ])
 def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):
     path = tmp_path / "b.json"
@@ -197,3 +204,11 @@ def test_two_golden_files_of_one_name_are_refused(tmp_path):
     copy.write_text(FILES[0].read_text())
     done = cli("golden", "verify", str(copy), str(FILES[0]), "--runtimes", "nlsoft_min")
     assert done.returncode == 2 and "another golden file given has the name" in done.stderr
+
+
+def test_a_golden_file_nested_too_deeply_is_one_error_line(tmp_path):
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    done = cli("golden", "verify", str(path), "--runtimes", "nlsoft_min", "--steps", "1")
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert f"{path}: not a golden file (JSON nested too deeply)" in done.stderr, done.stderr

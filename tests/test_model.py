@@ -10,9 +10,12 @@ from nlsoft_min.errors import InputError
 from nlsoft_min.model import (
     ARCHITECTURES,
     FLASH_LIMIT_BYTES,
+    FLOAT32_MAX,
+    FLOAT32_TINY,
     RecursiveModel,
     input_size,
     load_model,
+    model_from_dict,
     model_to_dict,
     save_model,
 )
@@ -111,7 +114,44 @@ BAD_EDITS = {
     "bad p": (lambda d: d.update(p=30), "p = 30"),
     "zero scale": (lambda d: d["normalisation"]["x_scale"].__setitem__(0, 0.0),
                    "scales must be positive"),
+    # float32's range: 1e-320 is zero on the board, 1e308 inf (both gave NaN predictions)
+    "subnormal scale": (lambda d: d["normalisation"]["x_scale"].__setitem__(0, 1e-320),
+                        "at least 1.18e-38"),
+    "huge weight": (lambda d: d["layers"][2]["params"]["weight"][0].__setitem__(0, 1e308),
+                    "layers[2].params.weight: a value beyond +/-3.4e+38"),
+    "huge offset": (lambda d: d["normalisation"]["x_offset"].__setitem__(0, 4e38),
+                    "normalisation.x_offset: a value beyond"),
+    "integer beyond float": (lambda d: d["layers"][2]["params"]["bias"].__setitem__(0, 10**400),
+                             "layers[2].params.bias: not an array of numbers"),
+    "null in array": (lambda d: d["layers"][2]["params"]["bias"].__setitem__(0, None),
+                      "layers[2].params.bias: not an array of numbers"),
+    "numeric text": (lambda d: d["layers"][2]["params"]["bias"].__setitem__(0, "1.0"),
+                     "not an array of numbers"),
+    "boolean weight": (lambda d: d["layers"][2]["params"]["bias"].__setitem__(0, True),
+                       "not an array of numbers"),
+    "carry_state text": (lambda d: d.update(carry_state="no"),
+                         "'carry_state' must be true or false, got 'no'"),
 }
+
+
+def test_weights_at_float32s_limits_load():
+    """The bounds are float32's own: its largest number and smallest normal scale pass."""
+    doc = model_to_dict(_model("lstm"))
+    doc["layers"][2]["params"]["weight"][0][0] = FLOAT32_MAX
+    doc["normalisation"]["x_scale"][0] = FLOAT32_TINY
+    model = model_from_dict(doc, "limits.json")
+    assert model.layers[2].params["weight"][0, 0] == np.float32(FLOAT32_MAX)
+    assert model.x_scale[0] == np.float32(FLOAT32_TINY)
+    assert FLOAT32_MAX == float(np.finfo(np.float32).max)
+    assert FLOAT32_TINY == float(np.finfo(np.float32).tiny)
+
+
+def test_json_nested_too_deeply_is_one_line(tmp_path):
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(InputError, match="JSON nested too deeply") as err:
+        load_model(path)
+    assert str(path) in str(err.value)
 
 
 @pytest.mark.parametrize("case", list(BAD_EDITS))
