@@ -30,6 +30,8 @@ from nlsoft_min.model import (
     N_OUTPUTS,
     describe,
     load_model,
+    model_from_dict,
+    model_to_dict,
     save_model,
 )
 from nlsoft_min.plant import check_mass
@@ -97,11 +99,40 @@ def _positive(name, value):
 
 
 OUTPUT_FILES = ("json", "csv", "plot", "markdown")  # file options whose folder must exist
+# Longest prediction horizon the host commands take: 8.3 s at 120 Hz, already far past
+# the twin's response (N = 12 sees 90 % of it); the cost's (N n, N n) weight matrix is
+# 72 MB there, and a larger N asked for memory this machine does not have.
+MAX_HORIZON = 1000
+
+
+def _file_options(args):
+    """(option, path) for every file a command reads or writes (not stdout's "-")."""
+    named = []
+    for name in OUTPUT_FILES + ("out", "data", "weights", "path"):
+        value = getattr(args, name, None)
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, (str, Path)) and str(v) not in ("", "-"):
+                named.append((f"--{name}", Path(v)))
+    return named
+
+
+def _check_distinct(args) -> None:
+    """InputError if an output file is also another option's file: one would overwrite
+    the other (a report over the weights just trained, over the data read)."""
+    named = _file_options(args)
+    for i, (option, path) in enumerate(named):
+        if option.lstrip("-") not in OUTPUT_FILES + ("out",):
+            continue
+        for other, other_path in named[:i] + named[i + 1:]:
+            if path.resolve() == other_path.resolve():
+                raise InputError(f"{option} {path}: also given as {other}; give each its "
+                                 "own file")
 
 
 def _check_common(args) -> None:
     """The options many commands share, checked before any work, so that a bad one never
     leaves a half-done job on disk (weights written, then the report refused)."""
+    _check_distinct(args)
     for name in ("seed", "data_seed"):
         value = getattr(args, name, None)
         if value is not None and value < 0:
@@ -155,6 +186,11 @@ def _train_one(name, dataset, args, cfg, provenance, out) -> dict:
     except InputError as e:  # too little data for the folds or rollouts: name the data
         raise InputError(f"{provenance['data'].get('file', 'the collected data')}: {e}") from None
     report["train_seconds"] = round(time.time() - t0, 1)
+    try:  # what a weights file may hold (finite, float32's range), checked before writing one
+        model_from_dict(model_to_dict(model), "the trained model")
+    except InputError as e:
+        raise InputError(f"{provenance['data'].get('file', 'the collected data')}: training "
+                         f"diverged ({e}); check the data's units and range") from None
     model.provenance = {**provenance, "command": " ".join(["nlsoft-min"] + sys.argv[1:]),
                         **{k: report[k] for k in ("folds", "l2_mm", "rollout_l2_mm",
                                                   "free_run_l2_mm", "config")}}
@@ -325,6 +361,8 @@ def _config(args, Q=ControllerConfig.Q, Lam=ControllerConfig.Lam) -> ControllerC
     """The controller's settings from --horizon, --mode, --Q and --Lam (defaults ``Q``,
     ``Lam``)."""
     _positive("--horizon", args.horizon)
+    if args.horizon > MAX_HORIZON:
+        raise InputError(f"--horizon {args.horizon}: at most {MAX_HORIZON} (8.3 s at 120 Hz)")
     return ControllerConfig(N=args.horizon, mode=args.mode,
                             Q=_weights("--Q", args.Q, N_OUTPUTS, Q),
                             Lam=_weights("--Lam", args.Lam, M_INPUTS, Lam))
@@ -466,6 +504,15 @@ def _ratio(value) -> str:
 
 def cmd_demo(args) -> int:
     out = check_folder(f"--out {args.out}", args.out)
+    csv_path, png_path = (out / f"demo_{DEMO_RUN['path']}{ext}" for ext in (".csv", ".png"))
+    for target in (csv_path, png_path):  # before the run, so a bad target costs nothing
+        _check_writable("--out", str(target))
+    from nlsoft_min import figures
+    try:
+        figures._pyplot()
+        no_plot = None
+    except InputError as e:  # matplotlib is an optional extra: the demo goes on without
+        no_plot = str(e)
     model = load_model(_shipped(DEMO_RUN["weights"]))
     _log(f"demo: {DEMO_RUN['weights'].upper()} tracks the {DEMO_RUN['path']} on the twin for "
          f"{DEMO_RUN['seconds']:g} s ...")
@@ -477,16 +524,14 @@ def cmd_demo(args) -> int:
           f"after the {experiments.RAMP_S:g} s ramp); control step {step_ms:.2f} ms median, "
           f"{1e3 / step_ms:.0f} Hz possible, {1 / run['dt_s']:.0f} Hz used; faults "
           f"{run['faults']}")
-    csv_path = out / f"demo_{DEMO_RUN['path']}.csv"
     _write_text(str(csv_path), run_csv(run))
     print(f"trajectory: {csv_path}")
-    try:
-        from nlsoft_min import figures
-        png = figures.tracking_3d(run, out / f"demo_{DEMO_RUN['path']}.png",
+    if no_plot is None:
+        png = figures.tracking_3d(run, png_path,
                                   f"{DEMO_RUN['weights'].upper()}, {DEMO_RUN['path']}")
         print(f"3-D plot: {png}")
-    except InputError as e:  # matplotlib is an optional extra
-        print(f"no plot: {e}")
+    else:
+        print(f"no plot: {no_plot}")
     _write_json(args.json, {"path": DEMO_RUN["path"], "weights": DEMO_RUN["weights"],
                             "seconds": DEMO_RUN["seconds"], "rmse_mm": rmse,
                             "step_ms_median": step_ms, "faults": run["faults"],

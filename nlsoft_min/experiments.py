@@ -115,6 +115,7 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
     obs, neutral = settle(plant, u_start)
     ctl.reset(u_start, neutral)
     path = path_name(neutral) if callable(path_name) else make(path_name, neutral, seconds)
+    check_within_workspace(model, path)
     T = len(path.positions_mm) - 1
     at_step = {}
     for t_s, key, value in events:
@@ -143,20 +144,36 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
         y[k] = obs.position_mm
     return {"reference_mm": path.positions_mm[1:T + 1], "position_mm": y, "y_hat_mm": y_hat,
             "u_rad": u, "sensors": sensors, "step_s": step_s, "faults": faults,
-            "dt_s": path.dt_s, "u0_rad": u_start, "y0_mm": neutral}
+            "dt_s": path.dt_s, "u0_rad": u_start, "y0_mm": neutral, "path": path.name}
 
 
-def check_scored(T: int, dt_s: float) -> None:
+def check_within_workspace(model, path) -> None:
+    """InputError if ``path`` leaves the model's output range y_offset +/- y_scale [mm]:
+    the controller refuses such a reference (it holds the last command), so the run would
+    measure nothing, and a path far out overflowed its RMSE to inf."""
+    lo, hi = model.y_offset - model.y_scale, model.y_offset + model.y_scale  # (3,) [mm]
+    y = path.positions_mm  # (T, 3) [mm]
+    out = np.flatnonzero(np.any((y < lo) | (y > hi), axis=1))
+    if out.size:
+        def mm(v):
+            return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
+        raise InputError(f"path {path.name!r} leaves the model's workspace at sample "
+                         f"{out[0]}, {mm(y[out[0]])} mm (range {mm(lo)} .. {mm(hi)} mm): the "
+                         "controller would refuse it")
+
+
+def check_scored(T: int, dt_s: float, path_name=None) -> None:
     """InputError unless a run of T samples outlasts the ramp-in that ``rmse_mm`` skips."""
     if T <= int(round(RAMP_S / dt_s)):
-        raise InputError(f"a run of {T} samples ({T * dt_s:.3g} s) ends before the "
+        on = "" if path_name is None else f"path {path_name!r}: "
+        raise InputError(f"{on}a run of {T} samples ({T * dt_s:.3g} s) ends before the "
                          f"{RAMP_S:g} s ramp, after which the RMSE is scored: make it longer "
                          "(--seconds, or a longer path file)")
 
 
 def rmse_mm(run) -> float:
     """RMSE [mm] of the true position against the reference, after the ramp-in."""
-    check_scored(len(run["position_mm"]), run["dt_s"])
+    check_scored(len(run["position_mm"]), run["dt_s"], run.get("path"))
     start = int(round(RAMP_S / run["dt_s"]))
     err = run["position_mm"][start:] - run["reference_mm"][start:]
     return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))

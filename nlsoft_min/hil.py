@@ -43,7 +43,7 @@ from nlsoft_min import data, link
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.deploy import board_model
 from nlsoft_min.errors import InputError
-from nlsoft_min.experiments import check_scored, rmse_mm, run_path, settle
+from nlsoft_min.experiments import check_scored, check_within_workspace, rmse_mm, run_path, settle
 from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
 from nlsoft_min.trajectories import RAMP_S, make_within
 
@@ -384,7 +384,8 @@ def run(session: Session, weights_file, path_name="eight", seconds=None, seed=0,
     plant, obs, neutral = _settled_twin(params, seed)
     path = make_within(path_name, neutral, seconds, BOARD_MAX_POINTS, "the board's upload")
     T = len(path.positions_mm) - 1
-    check_scored(T, path.dt_s)  # before the board is sent anything
+    check_scored(T, path.dt_s, path.name)  # before the board is sent anything
+    check_within_workspace(board_model(weights_file), path)
     max_raw = plant.calibration_max[0]  # (w,) [counts]
     u_applied = np.asarray(params.u_start_rad, float)
     session.upload(link.WEIGHTS, Path(weights_file).read_bytes())

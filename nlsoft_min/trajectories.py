@@ -42,6 +42,9 @@ from nlsoft_min.plant import DT_S
 PATHS = ("eight", "pringle", "line")
 
 RAMP_S = 1.0  # [s] raised-cosine ramp of offset and amplitude; a jump would be a step
+# Longest path built: one hour at 120 Hz. A closed-loop run keeps ~30 floats a sample
+# (100 MB here) and takes about 25 min on this machine; --seconds 1e9 asked for 900 GB.
+MAX_POINTS = 432_000
 
 # The twin has two servos, so its settled positions form a surface, not a volume: over
 # the whole servo range they lie within 0.11 mm of y0 - y0_0 = 1.10 (y2 - y2_0) (a
@@ -101,6 +104,9 @@ def _times(seconds: float) -> np.ndarray:
     """Sample times t = k DT_S [s], k = 0 .. T-1, T = round(seconds / DT_S) (>= 1)."""
     if not seconds > 0:
         raise ValueError(f"seconds={seconds}: must be > 0")
+    if seconds > MAX_POINTS * DT_S:
+        raise InputError(f"--seconds {seconds:g}: paths of up to {MAX_POINTS * DT_S:g} s "
+                         f"({MAX_POINTS} samples at {1 / DT_S:g} Hz)")
     return np.arange(max(1, round(seconds / DT_S))) * DT_S  # (T,)
 
 
@@ -251,6 +257,9 @@ def from_csv(path, neutral_mm) -> Path:
     if bad.size:
         raise InputError(f"{path}: t is not increasing at row {bad[0] + 3} "
                          f"({t[bad[0]]:g} then {t[bad[0] + 1]:g})")
+    if t[-1] - t[0] > MAX_POINTS * DT_S:
+        raise InputError(f"{path}: t spans {t[-1] - t[0]:g} s; paths of up to "
+                         f"{MAX_POINTS * DT_S:g} s ({MAX_POINTS} samples)")
     n = int(np.floor((t[-1] - t[0]) / DT_S + 1e-6)) + 1  # samples on the grid
     grid = t[0] + np.arange(n) * DT_S  # (n,)
     if not (len(t) == n and np.max(np.abs(t - grid)) <= _ON_GRID_TOL_S):

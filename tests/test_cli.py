@@ -295,3 +295,60 @@ def test_too_many_folds_are_refused_before_training(log_csv, tmp_path):
 def test_a_twin_driven_out_of_its_working_range_is_reported():
     assert_clean_error(run("track", "--plant", "stiffness_scale=1e6", "--seconds", 2),
                        "diverged", "stiffness_scale=1000000.0")
+
+
+@pytest.mark.parametrize("args, fragments", [
+    (("--horizon", 1001), ("--horizon 1001", "at most 1000")),
+    (("--seconds", 1e9), ("--seconds 1e+09", "up to 3600 s")),
+    (("--seconds", 1e308), ("--seconds 1e+308", "up to 3600 s")),
+])
+def test_sizes_beyond_memory_are_refused_before_any_work(args, fragments):
+    assert_clean_error(run("track", *args), *fragments)  # asked for 671 GB and 894 GB
+
+
+def test_a_path_file_too_long_or_outside_the_workspace_is_refused(tmp_path):
+    long = tmp_path / "long.csv"  # two rows 1e12 s apart: a grid of 1.2e14 samples
+    long.write_text("t,y0,y1,y2\n0,0,0,0\n1e12,0,0,0\n")
+    assert_clean_error(run("track", "--path", long), "long.csv: t spans 1e+12 s", "3600 s")
+    assert_clean_error(run("deploy", "--dry-run", "--port", "/dev/null", "--stage",
+                           tmp_path / "stage", "--path", long), "long.csv: t spans")
+    far = tmp_path / "far.csv"  # finite, but its RMSE overflowed to inf
+    far.write_text("t,y0,y1,y2\n" + "".join(f"{k / 120:.6f},{1e300 if k > 200 else 0},0,0\n"
+                                            for k in range(300)))
+    for command in ("track", "hil --simulate-device"):  # hil: before the board gets anything
+        assert_clean_error(run(*command.split(), "--path", far), "path 'far.csv' leaves the "
+                           "model's workspace at sample 201, (1e+300, ", "would refuse it")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["far.csv", "long.csv"]
+
+
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
+def test_an_output_that_is_also_another_options_file_is_refused(log_csv, tmp_path):
+    data_copy = tmp_path / "log.csv"
+    data_copy.write_text(log_csv.read_text())
+    same = tmp_path / "same.json"
+    assert_clean_error(run("train", "--model", "fc", "--data", data_copy, "--out", same,
+                           "--json", same), "--json", "also given as --out")
+    assert_clean_error(run("evaluate", "--weights", "weights/fc.json", "--data", data_copy,
+                           "--json", data_copy), f"--json {data_copy}: also given as --data")
+    assert data_copy.read_text() == log_csv.read_text() and not same.exists()
+
+
+def test_demo_refuses_a_plot_it_cannot_write_before_the_run(tmp_path):
+    (tmp_path / "demo_eight.png").mkdir()
+    assert_clean_error(run("demo", "--out", tmp_path), "demo_eight.png: is a folder")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demo_eight.png"]
+
+
+@pytest.mark.xdist_group("cli_module_fixtures")  # computed once
+def test_training_that_diverges_names_the_data_and_writes_nothing(log_csv, tmp_path):
+    ds = data.load(log_csv)
+    huge = tmp_path / "huge.npz"  # positions in units 1e300 times too small: finite, absurd
+    data.save(data.Dataset(ds.t_s, ds.u_rad, ds.sensors, ds.position_mm * 1e300), huge)
+    out = tmp_path / "w.json"
+    result = run("train", "--model", "fc", "--data", huge, "--out", out, "--folds", 2,
+                 "--epochs", 1, "--rollout-epochs", 1, "--rollout-fresh-steps", 0,
+                 "--rollout-held-steps", 0)
+    last = result.stderr.strip().splitlines()[-1]
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert last.startswith(f"nlsoft-min: error: {huge}: training diverged"), last
+    assert not out.exists()
