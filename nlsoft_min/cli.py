@@ -142,6 +142,8 @@ def _check_common(args) -> None:
         raise InputError(f"--seconds {seconds:g}: must be a positive number of seconds")
     for name in OUTPUT_FILES:
         path = getattr(args, name, None)
+        if path == "":
+            raise InputError(f"--{name} '': an empty file name")
         if path and path != "-":
             _check_writable(f"--{name}", path)
 

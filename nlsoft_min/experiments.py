@@ -63,11 +63,12 @@ def plant_params(overrides) -> PlantParams:
     """PlantParams with ``KEY=VALUE`` overrides (e.g. "load_g=50"); InputError if bad."""
     params = PlantParams()
     fields = {f.name for f in dataclasses.fields(PlantParams)}
+    scalars = sorted(k for k in fields if not isinstance(getattr(params, k), np.ndarray))
     for item in overrides or ():
         key, sep, value = item.partition("=")
         if not sep or key not in fields:
             raise InputError(f"--plant {item!r}: expected KEY=VALUE with KEY one of "
-                             f"{', '.join(sorted(fields))}")
+                             f"{', '.join(scalars)}")  # the servo limits are not settable
         current = getattr(params, key)
         try:
             parsed = float(value) if not isinstance(current, int) else int(value)

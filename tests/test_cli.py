@@ -333,6 +333,13 @@ def test_an_output_that_is_also_another_options_file_is_refused(log_csv, tmp_pat
     assert data_copy.read_text() == log_csv.read_text() and not same.exists()
 
 
+def test_an_empty_file_name_and_the_servo_limits_as_plant_keys_are_refused():
+    assert_clean_error(run("track", "--json", ""), "--json '': an empty file name")
+    listed = run("track", "--plant", "foo=1")  # the keys offered are the settable ones
+    assert_clean_error(listed, "KEY one of creep_scale", "substeps")
+    assert "u_min_rad" not in listed.stderr
+
+
 def test_demo_refuses_a_plot_it_cannot_write_before_the_run(tmp_path):
     (tmp_path / "demo_eight.png").mkdir()
     assert_clean_error(run("demo", "--out", tmp_path), "demo_eight.png: is a folder")
