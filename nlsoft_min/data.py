@@ -36,7 +36,15 @@ from nlsoft_min import excitation
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.files import atomic_open
-from nlsoft_min.plant import DT_S, M_SERVOS, N_AXES, W_SENSORS, PlantParams, SoftActuator
+from nlsoft_min.plant import (
+    DT_S,
+    M_SERVOS,
+    N_AXES,
+    W_SENSORS,
+    PlantParams,
+    SoftActuator,
+    check_mass,
+)
 
 # CSV columns: t [s], u0 u1 [rad], l0..l10 [normalised], y0 y1 y2 [mm].
 COLUMNS = (
@@ -143,7 +151,9 @@ def collect(
         log: called with progress lines ("collect: 40% (2880/7200 steps)"), if given.
         max_load_g: loads up to this mass [g] are hung on and off at random times
             (excitation.load_schedule), each repeat its own, on top of ``params.load_g``;
-            0 hangs none. ``params`` itself is not changed.
+            0 hangs none. ``params`` itself is not changed. InputError, before any
+            simulation, if max_load_g, or params.load_g plus it, is not a mass in
+            [0, plant.MAX_LOAD_G].
     Returns:
         Dataset of repeats * T rows, episode after episode, t restarting at 0 in each.
     """
@@ -154,6 +164,8 @@ def collect(
                             p.u_start_rad, DT_S)
     R, T, _ = U.shape  # (R, T, m)
     loads_g = excitation.load_schedule(R, T, (seed, LOAD_STREAM), max_load_g, DT_S)  # (R, T)
+    # The limit is on what hangs at once; load_schedule has checked max_load_g alone.
+    check_mass("params.load_g + max_load_g", float(np.max(base_load_g)) + max_load_g)
     plant = SoftActuator(p, seed=seed, batch=R)
     sensors = np.empty((R, T, W_SENSORS))
     position_mm = np.empty((R, T, N_AXES))

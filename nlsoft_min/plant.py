@@ -81,17 +81,49 @@ CALIBRATION_POSES_DEG = (
 CALIBRATION_HOLD_S = 0.4
 
 
+# Largest load [g]: about the most the two RX-64s hold at stall, 2 x 6.3 N m (64 kgf cm at
+# 18 V) over the 25 mm spools = 500 N = 51 kgf; 365 x the paper's 137 g. The twin stays
+# finite with loads drawn up to 100 kg hung on and taken off (data.collect); 200 kg
+# diverges.
+MAX_LOAD_G = 50_000.0
+
+
 def check_mass(name: str, value_g) -> None:
-    """InputError naming ``name`` unless ``value_g`` is a finite mass >= 0 [g] (a load)."""
-    if not (np.isfinite(value_g) and value_g >= 0):
-        raise InputError(f"{name} {value_g!r}: must be a finite mass >= 0 [g]")
+    """InputError naming ``name`` unless ``value_g`` is a finite load in [0, MAX_LOAD_G] [g]."""
+    if not (np.isfinite(value_g) and 0 <= value_g <= MAX_LOAD_G):
+        raise InputError(f"{name} {value_g!r}: must be a finite mass >= 0 and <= "
+                         f"{MAX_LOAD_G:g} g (the most the two RX-64 servos hold at stall)")
 
 
-# PlantParams scalars that must be > 0 (a rate, a time, a count, the mesh's stiffness) and
-# those that may be 0 (switched off); load_g is a mass (check_mass).
-POSITIVE_PARAMS = ("stiffness_scale", "servo_speed_rad_s", "servo_lag_s", "substeps")
-NON_NEGATIVE_PARAMS = ("hysteresis_scale", "creep_scale", "sensor_noise", "sensor_drift",
-                       "em_disturbance", "mocap_noise_mm")
+# Upper limits of the other PlantParams scalars, (largest value, why), each where the value
+# stops describing a rig like this one. POSITIVE_PARAMS must be > 0 (a rate, a time, a
+# count, the mesh's stiffness); NON_NEGATIVE_PARAMS may be 0 (switched off).
+# At 1e8 x the mesh's 0.025-0.35 N/mm become 2.5e6-3.5e7 N/mm; a solid steel bar of its
+# 14 x 7 x 3 cm is 200 GPa x 21 cm^2 / 14 cm = 3e6 N/mm.
+MAX_MATERIAL_SCALE = 1e8
+STEEL = "there the polyurethane mesh is as stiff as a solid steel bar of its size"
+# Noise, drift or interference of one full scale leave only noise clipped at 0 and 4095.
+FULL_SCALE = "one full scale already drowns the 12-bit reading"
+POSITIVE_PARAMS = {
+    "stiffness_scale": (MAX_MATERIAL_SCALE, STEEL),
+    # 90 x the RX-64's 6.7 rad/s; 300 deg in one sample would be 628 rad/s.
+    "servo_speed_rad_s": (600.0, "there the servo crosses its whole 300 deg travel in about "
+                                 "one sample"),
+    "servo_lag_s": (60.0, "a servo that slow does not follow its goal within a 60 s repeat"),
+    # 100 sub-steps (h = 83 us, 1/240 of the 20 ms servo lag) are within 0.015 mm of 1000
+    # under random holds, noise-free: a seventh of the motion capture's noise. More only
+    # cost time: 2 s of `track` took 16 s at 100 sub-steps, 150 s at 1000.
+    "substeps": (100, "finer integration of a 1/120 s sample changes nothing measurable"),
+}
+NON_NEGATIVE_PARAMS = {
+    "hysteresis_scale": (MAX_MATERIAL_SCALE, STEEL),
+    "creep_scale": (MAX_MATERIAL_SCALE, STEEL),
+    "sensor_noise": (1.0, FULL_SCALE),
+    "sensor_drift": (1.0, FULL_SCALE),
+    "em_disturbance": (1.0, FULL_SCALE),
+    "mocap_noise_mm": (100.0, "noise over twice the workspace's widest axis, 42.8 mm, "
+                              "no longer locates the end effector"),
+}
 
 
 def changed_params(params) -> str:
@@ -107,10 +139,15 @@ def check_param(name: str, key: str, value) -> None:
     """InputError naming ``name`` unless ``value`` is allowed for PlantParams.``key``."""
     if key == "load_g":
         check_mass(name, value)
-    elif key in POSITIVE_PARAMS and not value > 0:
-        raise InputError(f"{name}: {key} must be > 0")
-    elif key in NON_NEGATIVE_PARAMS and not value >= 0:
-        raise InputError(f"{name}: {key} must be >= 0 (0 switches it off)")
+    elif key in POSITIVE_PARAMS:
+        top, why = POSITIVE_PARAMS[key]
+        if not 0 < value <= top:
+            raise InputError(f"{name}: {key} {value!r} must be > 0 and <= {top:g} ({why})")
+    elif key in NON_NEGATIVE_PARAMS:
+        top, why = NON_NEGATIVE_PARAMS[key]
+        if not 0 <= value <= top:
+            raise InputError(f"{name}: {key} {value!r} must be >= 0 (0 switches it off) "
+                             f"and <= {top:g} ({why})")
 
 
 @dataclass

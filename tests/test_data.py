@@ -6,7 +6,7 @@ import pytest
 from nlsoft_min import data, excitation
 from nlsoft_min.data import COLUMNS, Dataset
 from nlsoft_min.errors import InputError
-from nlsoft_min.plant import DT_S, PlantParams, SoftActuator
+from nlsoft_min.plant import DT_S, MAX_LOAD_G, PlantParams, SoftActuator
 
 # Written precision of the CSV per column group (half a unit of the last digit, + rounding).
 CSV_ATOL = {"t_s": 5e-7, "u_rad": 5e-8, "sensors": 5e-7, "position_mm": 5e-6}
@@ -372,3 +372,26 @@ def test_collect_with_loads_hangs_them_per_repeat(collected):
     assert not np.array_equal(loaded.sensors, d.sensors)
     same = data.collect(2, seed=3, max_load_g=0.0)
     assert_datasets_close(same, d, dict.fromkeys(FIELDS, 0.0))
+
+
+def test_collect_refuses_loads_beyond_the_limit_before_simulating(monkeypatch):
+    """max_load_g, and params.load_g plus it (what hangs at once), must stay within
+    MAX_LOAD_G; the limit itself is accepted. Checked before a plant is built."""
+    class Simulated(Exception):
+        pass
+
+    def no_simulation(*args, **kwargs):
+        raise Simulated
+
+    monkeypatch.setattr(data, "SoftActuator", no_simulation)
+    for base_g, max_g in ((0.0, MAX_LOAD_G), (MAX_LOAD_G / 2, MAX_LOAD_G / 2),
+                          (MAX_LOAD_G, 0.0)):
+        with pytest.raises(Simulated):
+            data.collect(1, 0, params=PlantParams(load_g=base_g), max_load_g=max_g)
+    above = float(np.nextafter(MAX_LOAD_G, np.inf))
+    with pytest.raises(InputError, match=rf"^max_load_g {above!r}: must be a finite mass "
+                                         r">= 0 and <= 50000 g"):
+        data.collect(1, 0, max_load_g=above)
+    with pytest.raises(InputError, match=r"^params.load_g \+ max_load_g 60000.0: must be a "
+                                         r"finite mass >= 0 and <= 50000 g"):
+        data.collect(1, 0, params=PlantParams(load_g=30000.0), max_load_g=30000.0)

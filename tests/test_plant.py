@@ -1,7 +1,8 @@
 """Tests for nlsoft_min.plant: every effect of the twin checked by its signature.
 
 Only the public API is used (``SoftActuator``, ``PlantParams``, ``Observation``,
-``static_position_mm``, ``calibration_max`` and the module constants), so the tests say
+``static_position_mm``, ``calibration_max``, ``check_param`` / ``check_mass`` and the
+module constants), so the tests say
 what a user of the twin can rely on, not how it is built. docs/plant.md lists the
 equations and a table of the numbers measured here.
 
@@ -11,22 +12,31 @@ Conventions:
 - Positions are in mm, angles in rad, times in s; t90 is reported at sample resolution
   (the first sample at or past 90 %, 8.33 ms steps).
 - Every assertion message prints the measured quantity and its threshold.
-The whole file runs in about 30 s.
+The whole file runs in about 80 s on two cores, 2 min in one process (docs/plant.md).
 """
 
 import time
+import warnings
+from dataclasses import fields
 
 import numpy as np
 import pytest
 
+from nlsoft_min.errors import InputError
 from nlsoft_min.plant import (
     ADC_FULL_SCALE,
     DT_S,
+    MAX_LOAD_G,
+    MAX_MATERIAL_SCALE,
+    NON_NEGATIVE_PARAMS,
+    POSITIVE_PARAMS,
     RX64_RAD_PER_TICK,
     THETA_SLACK_RAD,
     W_SENSORS,
     PlantParams,
     SoftActuator,
+    check_mass,
+    check_param,
 )
 
 WORKSPACE_TARGET_MM = np.array([40.4, 28.3, 35.0])  # paper, "Materials and Methods"
@@ -465,3 +475,72 @@ def test_one_load_per_plant_of_a_batch():
             y = one.step(u[0]).position_mm
         np.testing.assert_allclose(y_batch[i], y, rtol=0, atol=1e-9)
     assert y_batch[2, 2] < y_batch[1, 2] < y_batch[0, 2] - 1.0
+
+
+# ----------------------------------------------------------------------------- parameter ranges
+# The largest allowed value of each scalar PlantParams field.
+LIMITS = {"load_g": MAX_LOAD_G,
+          **{key: top for key, (top, _) in {**POSITIVE_PARAMS, **NON_NEGATIVE_PARAMS}.items()}}
+
+
+def just_above(key):
+    return LIMITS[key] + 1 if key == "substeps" else float(np.nextafter(LIMITS[key], np.inf))
+
+
+def test_every_scalar_parameter_has_a_range_that_holds_its_default():
+    default = PlantParams()
+    scalars = {f.name for f in fields(PlantParams)
+               if not isinstance(getattr(default, f.name), np.ndarray)}
+    assert scalars == set(LIMITS), scalars ^ set(LIMITS)
+    for key in scalars:
+        check_param("PlantParams()", key, getattr(default, key))
+
+
+@pytest.mark.parametrize("key", sorted(LIMITS))
+def test_upper_limits_are_refused_in_one_line_naming_key_value_and_range(key):
+    top, above = LIMITS[key], just_above(key)
+    check_param("--plant", key, top)  # the limit itself is allowed
+    with pytest.raises(InputError) as err:
+        check_param(f"--plant '{key}={above!r}'", key, above)
+    message = str(err.value)
+    assert "\n" not in message and message.startswith(f"--plant '{key}={above!r}'"), message
+    assert f" {above!r}" in message and f"<= {top:g}" in message, message
+    assert ("mass >= 0" if key == "load_g" else f"{key} {above!r} must be >") in message, message
+
+
+def test_mass_limits_name_the_option():
+    check_mass("--max-load-g", MAX_LOAD_G)
+    for bad in (-1.0, just_above("load_g"), 1e308, float("nan"), float("inf")):
+        with pytest.raises(InputError, match=r"^--max-load-g .*: must be a finite mass >= 0 "
+                                             r"and <= 50000 g \(the most"):
+            check_mass("--max-load-g", bad)
+
+
+@pytest.mark.parametrize("key", ["load_g", "sensor_noise", "sensor_drift", "em_disturbance",
+                                 "mocap_noise_mm", "servo_speed_rad_s", "servo_lag_s",
+                                 "substeps"])
+def test_the_twin_runs_cleanly_at_the_limits(key):
+    """At each limit (set after the reset, which step() reads afresh) the twin steps 1.5 s at
+    the top corner and 0.5 s at the bottom one, the largest load taken off in between,
+    finite and without a RuntimeWarning."""
+    plant = SoftActuator(quiet())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        setattr(plant.params, key, LIMITS[key])
+        s_top, y_top, _ = hold(plant, np.deg2rad([50.0, 50.0]), samples(1.5))
+        plant.params.load_g = 0.0
+        s_low, y_low, _ = hold(plant, np.deg2rad([-100.0, -100.0]), samples(0.5))
+    for a in (s_top, y_top, s_low, y_low):
+        assert np.all(np.isfinite(a)), key
+    if key == "load_g":  # 50 kg pulls the mesh far down; it comes back up once taken off
+        assert y_top[-1, 2] < -100.0 < y_low[-1, 2], (y_top[-1], y_low[-1])
+
+
+@pytest.mark.parametrize("key", ["stiffness_scale", "hysteresis_scale", "creep_scale"])
+def test_material_scales_at_the_limit_report_a_divergence_without_warnings(key):
+    """Steel-like stiffness is allowed but beyond what 10 sub-steps integrate: one clean
+    InputError naming the parameter, no RuntimeWarning before it."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputError, match=f"diverged.*{key}={MAX_MATERIAL_SCALE}"):
+            SoftActuator(PlantParams(**{key: MAX_MATERIAL_SCALE}))
