@@ -140,10 +140,11 @@ def _check_common(args) -> None:
     seconds = getattr(args, "seconds", None)
     if seconds is not None and not (np.isfinite(seconds) and seconds > 0):
         raise InputError(f"--seconds {seconds:g}: must be a positive number of seconds")
+    for option, value in vars(args).items():  # '' would quietly mean "none" or "here"
+        if value == "" or (isinstance(value, list) and "" in value):
+            raise InputError(f"--{option.replace('_', '-')} '': an empty name")
     for name in OUTPUT_FILES:
         path = getattr(args, name, None)
-        if path == "":
-            raise InputError(f"--{name} '': an empty file name")
         if path and path != "-":
             _check_writable(f"--{name}", path)
 
@@ -336,7 +337,7 @@ def cmd_track(args) -> int:
 
 def cmd_bench(args) -> int:
     _positive("--steps", args.steps)
-    _positive("--horizon", args.horizon)
+    _horizon(args.horizon)
     paths = args.weights or [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
     models = [load_model(p) for p in paths]  # validate every file first
     rows = [bench(m, args.horizon, args.steps, args.seed, log=_log) for m in models]
@@ -359,12 +360,16 @@ def _shipped(name) -> Path:
     return p
 
 
+def _horizon(N) -> None:
+    _positive("--horizon", N)
+    if N > MAX_HORIZON:
+        raise InputError(f"--horizon {N}: at most {MAX_HORIZON} (8.3 s at 120 Hz)")
+
+
 def _config(args, Q=ControllerConfig.Q, Lam=ControllerConfig.Lam) -> ControllerConfig:
     """The controller's settings from --horizon, --mode, --Q and --Lam (defaults ``Q``,
     ``Lam``)."""
-    _positive("--horizon", args.horizon)
-    if args.horizon > MAX_HORIZON:
-        raise InputError(f"--horizon {args.horizon}: at most {MAX_HORIZON} (8.3 s at 120 Hz)")
+    _horizon(args.horizon)
     return ControllerConfig(N=args.horizon, mode=args.mode,
                             Q=_weights("--Q", args.Q, N_OUTPUTS, Q),
                             Lam=_weights("--Lam", args.Lam, M_INPUTS, Lam))
@@ -509,6 +514,8 @@ def cmd_demo(args) -> int:
     csv_path, png_path = (out / f"demo_{DEMO_RUN['path']}{ext}" for ext in (".csv", ".png"))
     for target in (csv_path, png_path):  # before the run, so a bad target costs nothing
         _check_writable("--out", str(target))
+        if args.json and args.json != "-" and Path(args.json).resolve() == target.resolve():
+            raise InputError(f"--json {args.json}: the demo writes {target} there")
     from nlsoft_min import figures
     try:
         figures._pyplot()

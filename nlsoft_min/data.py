@@ -36,6 +36,7 @@ from nlsoft_min import excitation
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.files import atomic_open
+from nlsoft_min.model import FLOAT32_MAX
 from nlsoft_min.plant import (
     DT_S,
     M_SERVOS,
@@ -237,6 +238,12 @@ def load(path: str | os.PathLike) -> Dataset:
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from e
     if table.shape[0] < 2:
         raise InputError(f"{path}: only {table.shape[0]} data row; at least 2 are needed")
+    huge = np.argwhere(np.abs(table) > FLOAT32_MAX)  # the trained weights would be too
+    if huge.size:
+        row, col = huge[0]
+        raise InputError(f"{path}: {_place(path, row)}, column '{COLUMNS[col]}': "
+                         f"{table[row, col]:g} is beyond float32's range (+/-3.4e38), in which "
+                         "the board computes: check the units")
     a, b, c = 1, 1 + M_SERVOS, 1 + M_SERVOS + W_SENSORS
     lo, hi = ControllerConfig.sensor_range  # a model trained on others would never run
     outside = np.argwhere((table[:, b:c] < lo) | (table[:, b:c] > hi))

@@ -41,7 +41,7 @@ import numpy as np
 
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
-from nlsoft_min.experiments import settle
+from nlsoft_min.experiments import check_within_workspace, settle
 from nlsoft_min.model import ARCHITECTURES, load_model
 from nlsoft_min.plant import PlantParams, SoftActuator
 from nlsoft_min.trajectories import make_within
@@ -112,15 +112,11 @@ def path_doc(model, name, neutral_mm, u0_rad, seconds=None, neutral_from="twin")
     that board_path_files writes to points_file: the path ``name`` around neutral_mm (3,)
     [mm], started at u0_rad (2,) [rad]; InputError if it leaves the model's output range."""
     path = make_within(name, neutral_mm, seconds, MAX_PATH_POINTS)
-    lo, hi = model.y_offset - model.y_scale, model.y_offset + model.y_scale  # (3,) [mm]
     moved_by = "--neutral-mm" if neutral_from == MEASURED else "--u0-deg"  # the neutral point
-    for what, y, hint in (("neutral point", np.asarray(neutral_mm, float)[None, :], moved_by),
-                          (f"path {name!r}", path.positions_mm, f"{moved_by} and --path")):
-        out = np.flatnonzero(np.any((y < lo) | (y > hi), axis=1))
-        if out.size:
-            raise InputError(f"{what} leaves the model's workspace at {y[out[0]].round(2)} "
-                             f"mm (range {lo.round(2)} .. {hi.round(2)} mm): the controller "
-                             f"would refuse it; check {hint}")
+    check_within_workspace(model, np.asarray(neutral_mm, float)[None, :], "neutral point", 0,
+                           f"; check {moved_by}")
+    check_within_workspace(model, path.positions_mm, f"path {name!r}",
+                           hint=f"; check {moved_by} and --path")
     T = len(path.positions_mm)
     return {"name": path.name, "dt_s": path.dt_s, "u0_rad": [float(v) for v in u0_rad],
             "y0_mm": [float(v) for v in neutral_mm], "neutral_from": neutral_from,

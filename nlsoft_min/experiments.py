@@ -116,7 +116,7 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
     obs, neutral = settle(plant, u_start)
     ctl.reset(u_start, neutral)
     path = path_name(neutral) if callable(path_name) else make(path_name, neutral, seconds)
-    check_within_workspace(model, path)
+    check_within_workspace(model, path.positions_mm, f"path {path.name!r}")
     T = len(path.positions_mm) - 1
     at_step = {}
     for t_s, key, value in events:
@@ -148,19 +148,20 @@ def run_path(model, path_name: str, seed: int = 0, params: PlantParams | None = 
             "dt_s": path.dt_s, "u0_rad": u_start, "y0_mm": neutral, "path": path.name}
 
 
-def check_within_workspace(model, path) -> None:
-    """InputError if ``path`` leaves the model's output range y_offset +/- y_scale [mm]:
-    the controller refuses such a reference (it holds the last command), so the run would
-    measure nothing, and a path far out overflowed its RMSE to inf."""
+def check_within_workspace(model, y_mm, what, first=1, hint="") -> None:
+    """InputError if a point of y_mm (T, 3) [mm], sample ``first`` on, leaves the model's
+    output range y_offset +/- y_scale: the controller refuses such a reference (it holds
+    the last command), so a run would measure nothing (a path far out overflowed its RMSE
+    to inf). Sample 0 of a path is its start, never a reference (Path.window)."""
     lo, hi = model.y_offset - model.y_scale, model.y_offset + model.y_scale  # (3,) [mm]
-    y = path.positions_mm  # (T, 3) [mm]
+    y = np.asarray(y_mm, float)[first:]
     out = np.flatnonzero(np.any((y < lo) | (y > hi), axis=1))
     if out.size:
         def mm(v):
             return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
-        raise InputError(f"path {path.name!r} leaves the model's workspace at sample "
-                         f"{out[0]}, {mm(y[out[0]])} mm (range {mm(lo)} .. {mm(hi)} mm): the "
-                         "controller would refuse it")
+        raise InputError(f"{what} leaves the model's workspace at sample {first + out[0]}, "
+                         f"{mm(y[out[0]])} mm (range {mm(lo)} .. {mm(hi)} mm): the controller "
+                         f"would refuse it{hint}")
 
 
 def check_scored(T: int, dt_s: float, path_name=None) -> None:

@@ -46,6 +46,7 @@ from nlsoft_min.model import (
     M_INPUTS,
     N_OUTPUTS,
     W_SENSORS,
+    is_numbers,
     load_model,
     model_from_dict,
     model_to_dict,
@@ -175,16 +176,18 @@ def read(path) -> dict:
     shapes = {"u0_rad": (M_INPUTS,), "y0_mm": (N_OUTPUTS,), "sensors": (T, W_SENSORS),
               "reference_mm": (T, N_OUTPUTS), "u_rad": (T, M_INPUTS), "y_hat_mm": (T, N_OUTPUTS)}
     for key, shape in shapes.items():
+        if not is_numbers(doc[key]):  # np.array would take text, null and true too
+            raise InputError(f"{path}: '{key}' is not an array of numbers")
         try:
             a = np.array(doc[key], dtype=float)
-        except (TypeError, ValueError, OverflowError):  # ragged, text, a huge integer
+        except (TypeError, ValueError, OverflowError):  # ragged, a huge integer
             raise InputError(f"{path}: '{key}' is not an array of numbers") from None
         if a.shape != shape:
             raise InputError(f"{path}: '{key}' has shape {a.shape}, expected {shape}")
         if not np.all(np.isfinite(a)):
             row = int(np.flatnonzero(~np.all(np.isfinite(a.reshape(len(a), -1)), axis=1))[0])
             raise InputError(f"{path}: '{key}' holds a value that is not a finite number "
-                             f"(null, NaN or beyond float64) in row {row}")
+                             f"(NaN, or beyond float64) in row {row}")
     if doc.get("steps", T) != T:
         raise InputError(f"{path}: {T} recorded steps, but 'steps' says {doc['steps']}")
     return doc

@@ -385,7 +385,7 @@ def run(session: Session, weights_file, path_name="eight", seconds=None, seed=0,
     path = make_within(path_name, neutral, seconds, BOARD_MAX_POINTS, "the board's upload")
     T = len(path.positions_mm) - 1
     check_scored(T, path.dt_s, path.name)  # before the board is sent anything
-    check_within_workspace(board_model(weights_file), path)
+    check_within_workspace(board_model(weights_file), path.positions_mm, f"path {path.name!r}")
     max_raw = plant.calibration_max[0]  # (w,) [counts]
     u_applied = np.asarray(params.u_start_rad, float)
     session.upload(link.WEIGHTS, Path(weights_file).read_bytes())

@@ -257,19 +257,21 @@ def _need(doc, key, kind, where):
     return value
 
 
-def _is_numbers(value) -> bool:
-    """True for a number (not true/false) or nested lists of them: np.array would also
-    take text, null and booleans as weights."""
+def is_numbers(value, depth=2) -> bool:
+    """True for a number (not true/false) or lists of them, ``depth`` levels deep at most
+    (the arrays are 1-D or 2-D): np.array would also take text, null and booleans."""
     if isinstance(value, list):
+        if depth == 0:
+            return False
         for v in value:
-            if not _is_numbers(v):
+            if not is_numbers(v, depth - 1):
                 return False
         return True
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _array(value, shape, where, dtype):
-    if not _is_numbers(value):
+    if not is_numbers(value):
         raise InputError(f"{where}: not an array of numbers of shape {shape}")
     try:
         arr = np.array(value, dtype=np.float64)
@@ -277,9 +279,10 @@ def _array(value, shape, where, dtype):
         raise InputError(f"{where}: not an array of numbers of shape {shape}") from None
     if arr.shape != tuple(shape):
         raise InputError(f"{where}: shape {arr.shape}, expected {tuple(shape)}")
-    if not np.all(np.abs(arr) <= FLOAT32_MAX):  # NaN too; JSON reads 1e400 as inf
-        raise InputError(f"{where}: a value beyond +/-{FLOAT32_MAX:.3g}, float32's range "
-                         "(the board's)")
+    # np.isfinite too: a float32 board may read FLOAT32_MAX itself as inf
+    if not (np.all(np.isfinite(arr)) and np.all(np.abs(arr) <= FLOAT32_MAX)):
+        raise InputError(f"{where}: a value that is not finite or beyond "
+                         f"+/-{FLOAT32_MAX:.3g}, float32's range (the board's)")
     return np.array(arr, dtype=dtype)
 
 
@@ -342,9 +345,10 @@ def model_from_dict(doc, path, dtype=np.float64) -> RecursiveModel:
                       ("y_scale_mm", N_OUTPUTS)):
         value = _need(norm, key, list, f"{path}: normalisation")
         arrays.append(_array(value, (size,), f"{path}: normalisation.{key}", dtype))
-    if np.any(arrays[1] < FLOAT32_TINY) or np.any(arrays[3] < FLOAT32_TINY):
-        raise InputError(f"{path}: normalisation scales must be positive (at least "
-                         f"{FLOAT32_TINY:.3g}, float32's smallest normal number)")
+    for key, scale in (("x_scale", arrays[1]), ("y_scale_mm", arrays[3])):
+        if np.any(scale < FLOAT32_TINY):
+            raise InputError(f"{path}: normalisation.{key}: scales must be positive (at "
+                             f"least {FLOAT32_TINY:.3g}, float32's smallest normal number)")
     model.set_normalisation(*arrays)
     count = _need(doc, "n_params", int, path)
     if count != model.n_params:

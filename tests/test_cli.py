@@ -333,8 +333,15 @@ def test_an_output_that_is_also_another_options_file_is_refused(log_csv, tmp_pat
     assert data_copy.read_text() == log_csv.read_text() and not same.exists()
 
 
-def test_an_empty_file_name_and_the_servo_limits_as_plant_keys_are_refused():
-    assert_clean_error(run("track", "--json", ""), "--json '': an empty file name")
+def test_an_empty_file_name_and_the_servo_limits_as_plant_keys_are_refused(tmp_path):
+    assert_clean_error(run("track", "--json", ""), "--json '': an empty name")
+    assert_clean_error(run("evaluate", "--weights", "weights/fc.json", "--data", ""),
+                       "--data '': an empty name")  # not: collect fresh data
+    assert_clean_error(run("demo", "--out", ""), "--out '': an empty name")  # not: here
+    assert_clean_error(run("demo", "--out", tmp_path, "--json", tmp_path / "demo_eight.csv"),
+                       "--json", "the demo writes")
+    assert_clean_error(run("bench", "--horizon", 200000), "--horizon 200000: at most 1000")
+    assert not any(tmp_path.iterdir())
     listed = run("track", "--plant", "foo=1")  # the keys offered are the settable ones
     assert_clean_error(listed, "KEY one of creep_scale", "substeps")
     assert "u_min_rad" not in listed.stderr
@@ -347,15 +354,11 @@ def test_demo_refuses_a_plot_it_cannot_write_before_the_run(tmp_path):
 
 
 @pytest.mark.xdist_group("cli_module_fixtures")  # computed once
-def test_training_that_diverges_names_the_data_and_writes_nothing(log_csv, tmp_path):
+def test_data_beyond_float32_are_refused_before_training(log_csv, tmp_path):
     ds = data.load(log_csv)
     huge = tmp_path / "huge.npz"  # positions in units 1e300 times too small: finite, absurd
     data.save(data.Dataset(ds.t_s, ds.u_rad, ds.sensors, ds.position_mm * 1e300), huge)
     out = tmp_path / "w.json"
-    result = run("train", "--model", "fc", "--data", huge, "--out", out, "--folds", 2,
-                 "--epochs", 1, "--rollout-epochs", 1, "--rollout-fresh-steps", 0,
-                 "--rollout-held-steps", 0)
-    last = result.stderr.strip().splitlines()[-1]
-    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
-    assert last.startswith(f"nlsoft-min: error: {huge}: training diverged"), last
+    assert_clean_error(run("train", "--model", "fc", "--data", huge, "--out", out),
+                       f"{huge}: row 0 (0-based), column 'y0': ", "beyond float32's range")
     assert not out.exists()

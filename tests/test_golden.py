@@ -174,6 +174,12 @@ def _broken(doc, case):
         doc["weights"]["n_params"] += 1
     elif case == "null sensor":
         doc["sensors"][3][2] = None
+    elif case == "nan sensor":
+        doc["sensors"][3][2] = float("nan")  # json.dumps writes NaN, json.loads reads it
+    elif case == "text sensor":
+        doc["sensors"][3][2] = "0.5"
+    elif case == "true command":
+        doc["u_rad"][3][0] = True
     elif case == "integer beyond float":
         doc["u0_rad"][0] = 10**400
     return doc
@@ -187,8 +193,11 @@ def _broken(doc, case):
     ("text", "'sensors' must be a list"),
     ("cut down", "5 recorded steps, but 'steps' says 371"),
     ("bad weights", "b.json: weights"),
-    ("null sensor", "'sensors' holds a value that is not a finite number (null, NaN or beyond "
-                    "float64) in row 3"),
+    ("null sensor", "'sensors' is not an array of numbers"),
+    ("nan sensor", "'sensors' holds a value that is not a finite number (NaN, or beyond "
+                   "float64) in row 3"),
+    ("text sensor", "'sensors' is not an array of numbers"),
+    ("true command", "'u_rad' is not an array of numbers"),
     ("integer beyond float", "'u0_rad' is not an array of numbers"),
 ])
 def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):

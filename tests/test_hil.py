@@ -438,6 +438,9 @@ def hil_run(relay, seconds, seed, on_tick):
     finally:
         _, err = device.stop()
         relay.close()
+    # the margin PACED_N buys, checked: a host too slow for it fails here, not as a flake
+    window_us = hil.REPLY_SHARE * 1e6 / 120.0
+    assert np.nanmedian(result["loop_us"]) < 0.5 * window_us, np.nanmedian(result["loop_us"])
     return result, alive, err
 
 

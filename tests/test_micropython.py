@@ -148,7 +148,8 @@ def test_bad_weights_files_give_one_clear_error_under_micropython():
     cases = dict(BAD_WEIGHTS)
     cases[json.dumps(gru)] = "weights/bad.json: layers[0].params.bias_hh: shape (14,), " \
                              "expected (15,)"
-    for value, message in ((1e308, "a value beyond +/-3.4e+38"),  # as nlsoft_min's
+    beyond = "a value that is not finite or beyond +/-3.4e+38"  # as nlsoft_min's
+    for value, message in ((1e308, beyond), ([[[1.0]]], "not an array of numbers"),
                            (None, "not an array of numbers"), ("1.0", "not an array of numbers"),
                            (True, "not an array of numbers")):
         edited = json.loads(WEIGHTS["/board/weights/gru.json"])
@@ -156,7 +157,8 @@ def test_bad_weights_files_give_one_clear_error_under_micropython():
         cases[json.dumps(edited)] = f"weights/bad.json: layers[2].params.bias: {message}"
     edited = json.loads(WEIGHTS["/board/weights/gru.json"])
     edited["normalisation"]["x_scale"][0] = 1e-320
-    cases[json.dumps(edited)] = "weights/bad.json: normalisation scales must be positive"
+    cases[json.dumps(edited)] = ("weights/bad.json: normalisation.x_scale: scales must be "
+                                 "positive")
     for text, message in cases.items():
         out = run_mp('''
 import json
