@@ -108,11 +108,14 @@ MAX_HORIZON = 1000
 def _file_options(args):
     """(option, path) for every file a command reads or writes (not stdout's "-")."""
     named = []
-    for name in OUTPUT_FILES + ("out", "data", "weights", "path"):
+    for name in OUTPUT_FILES + ("out", "data", "weights", "path", "files"):
         value = getattr(args, name, None)
         for v in value if isinstance(value, list) else [value]:
             if isinstance(v, (str, Path)) and str(v) not in ("", "-"):
                 named.append((f"--{name}", Path(v)))
+    if getattr(args, "func", None) is cmd_train_all:  # the weights it writes
+        for model in args.models or ARCHITECTURES:
+            named.append(("--out-dir", Path(args.out_dir) / f"{model}.json"))
     return named
 
 
@@ -121,7 +124,7 @@ def _check_distinct(args) -> None:
     the other (a report over the weights just trained, over the data read)."""
     named = _file_options(args)
     for i, (option, path) in enumerate(named):
-        if option.lstrip("-") not in OUTPUT_FILES + ("out",):
+        if option.lstrip("-") not in OUTPUT_FILES + ("out", "out-dir"):
             continue
         for other, other_path in named[:i] + named[i + 1:]:
             if path.resolve() == other_path.resolve():

@@ -212,14 +212,15 @@ def point(neutral_mm, seconds=10.0, offset_mm=EIGHT_OFFSET_MM) -> Path:
 _CSV_COLUMNS = ("t", "y0", "y1", "y2")
 
 
-def from_csv(path, neutral_mm) -> Path:
+def from_csv(path, neutral_mm, seconds=None) -> Path:
     """A user path from a CSV file with a header and columns t, y0, y1, y2.
 
     t [s] strictly increasing; y0, y1, y2 [mm] relative to the neutral point neutral_mm
     (3,) [mm]. Rows on the 1/120 s grid (t = t_first + k DT_S) are used as they are;
     otherwise the path is resampled onto that grid by linear interpolation, from the
-    first to the last time. No ramp is added: start the file at 0, 0, 0 to avoid a step.
-    Any problem raises InputError with one line naming the file.
+    first to the last time, or for ``seconds`` [s] at most (a file longer than MAX_POINTS
+    samples is taken when that cut is not). No ramp is added: start the file at 0, 0, 0
+    to avoid a step. Any problem raises InputError with one line naming the file.
     """
     name = FilePath(path).name
     y_0 = _neutral(neutral_mm)
@@ -257,12 +258,16 @@ def from_csv(path, neutral_mm) -> Path:
     if bad.size:
         raise InputError(f"{path}: t is not increasing at row {bad[0] + 3} "
                          f"({t[bad[0]]:g} then {t[bad[0] + 1]:g})")
-    if t[-1] - t[0] > MAX_POINTS * DT_S:
+    if t[-1] - t[0] > MAX_POINTS * DT_S and seconds is None:
         raise InputError(f"{path}: t spans {t[-1] - t[0]:g} s; paths of up to "
-                         f"{MAX_POINTS * DT_S:g} s ({MAX_POINTS} samples)")
-    n = int(np.floor((t[-1] - t[0]) / DT_S + 1e-6)) + 1  # samples on the grid
+                         f"{MAX_POINTS * DT_S:g} s ({MAX_POINTS} samples): cut it with --seconds")
+    n = int(np.floor(min(t[-1] - t[0], MAX_POINTS * DT_S) / DT_S + 1e-6)) + 1  # on the grid
+    if seconds is not None:
+        n = min(n, len(_times(seconds)))
     grid = t[0] + np.arange(n) * DT_S  # (n,)
-    if not (len(t) == n and np.max(np.abs(t - grid)) <= _ON_GRID_TOL_S):
+    if len(t) >= n and np.max(np.abs(t[:n] - grid)) <= _ON_GRID_TOL_S:
+        y = y[:n]  # on the grid: the file's own values
+    else:
         y = np.stack([np.interp(grid, t, y[:, a]) for a in range(3)], axis=1)  # (n, 3)
     return Path(name, y_0 + y, DT_S)
 
@@ -281,7 +286,7 @@ def make(name_or_file, neutral_mm, seconds=None) -> Path:
         build = _BUILDERS[key]
         return build(neutral_mm) if seconds is None else build(neutral_mm, seconds=seconds)
     if key.lower().endswith(".csv"):
-        p = from_csv(key, neutral_mm)
+        p = from_csv(key, neutral_mm, seconds)
         if seconds is None:
             return p
         idx = np.minimum(np.arange(len(_times(seconds))), len(p.positions_mm) - 1)  # (T,)

@@ -331,6 +331,14 @@ def test_an_output_that_is_also_another_options_file_is_refused(log_csv, tmp_pat
     assert_clean_error(run("evaluate", "--weights", "weights/fc.json", "--data", data_copy,
                            "--json", data_copy), f"--json {data_copy}: also given as --data")
     assert data_copy.read_text() == log_csv.read_text() and not same.exists()
+    assert_clean_error(run("train-all", "--out-dir", tmp_path, "--json", tmp_path / "gru.json"),
+                       "gru.json: also given as --out-dir")  # its report over the GRU
+    golden_file = tmp_path / "g.json"
+    golden_file.write_text("{}")
+    assert_clean_error(run("golden", "verify", golden_file, "--json", golden_file),
+                       "also given as --files")
+    assert golden_file.read_text() == "{}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.json", "log.csv"]
 
 
 def test_an_empty_file_name_and_the_servo_limits_as_plant_keys_are_refused(tmp_path):

@@ -249,3 +249,16 @@ def test_make_unknown_name():
     with pytest.raises(InputError) as e:
         tr.make("circle", NEUTRAL)
     assert all(n in str(e.value) for n in ("'circle'", "eight", "pringle", "line", ".csv"))
+
+
+def test_a_csv_over_an_hour_is_refused_unless_seconds_cut_it(tmp_path):
+    f = _write(tmp_path, "t,y0,y1,y2\n0,0,0,0\n1e12,0,0,1e12\n", "long.csv")  # y2: 1 mm/s
+    with pytest.raises(InputError, match=r"long.csv: t spans 1e\+12 s; paths of up to 3600 s"):
+        tr.make(str(f), NEUTRAL)
+    cut = tr.make(str(f), NEUTRAL, seconds=2.0).positions_mm  # the first 2 s of the file
+    assert cut.shape == (240, 3)
+    assert np.allclose(cut[:, 2] - NEUTRAL[2], np.arange(240) * DT_S, rtol=0, atol=1e-12)
+    rows = "".join(f"{k / 120!r},{k},0,0\n" for k in range(50))  # on the grid: kept exactly
+    on_grid = tr.make(str(_write(tmp_path, "t,y0,y1,y2\n" + rows, "grid.csv")), NEUTRAL,
+                      seconds=0.25).positions_mm
+    assert np.array_equal(on_grid[:, 0], NEUTRAL[0] + np.arange(30))
