@@ -277,7 +277,7 @@ def _evaluate_models(paths, dataset, source) -> dict:
     repeated = [p for i, p in enumerate(map(str, paths)) if p in map(str, paths[:i])]
     if repeated:
         raise InputError(f"--weights {repeated[0]}: given twice")
-    models = [(str(p), load_model(p)) for p in paths]  # validate every file first
+    models = [(str(p), _load_weights(p)) for p in paths]  # validate every file first
     archs = [model.architecture for _, model in models]
     results = {}
     for path, model in models:
@@ -325,7 +325,7 @@ def cmd_evaluate(args) -> int:
 def cmd_track(args) -> int:
     _positive("--runs", args.runs)
     _scored_seconds(args.seconds)
-    model = load_model(args.weights)
+    model = _load_weights(args.weights)
     params = plant_params(args.plant)
     config = _config(args)
     result = track(model, args.path, args.runs, args.seed, params, config, args.seconds,
@@ -342,7 +342,7 @@ def cmd_bench(args) -> int:
     _positive("--steps", args.steps)
     _horizon(args.horizon)
     paths = args.weights or [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
-    models = [load_model(p) for p in paths]  # validate every file first
+    models = [_load_weights(p) for p in paths]  # validate every file first
     rows = [bench(m, args.horizon, args.steps, args.seed, log=_log) for m in models]
     print(f"median times [ms] on this host, N = {args.horizon}, {args.steps} calls each")
     print(f"{'model':6}{'predict':>9}{'d1 sten':>9}{'d1 bp':>8}{'d1+d2':>8}{'shared':>8}  "
@@ -354,6 +354,14 @@ def cmd_bench(args) -> int:
               + "  ".join(f"{v:{len('step ' + m)}.3f}" for m, v in r["step_ms"].items()))
     _write_json(args.json, {"rows": rows})
     return 0
+
+
+def _load_weights(value):
+    """The model in weights file ``value``, or in the shipped one named fc, gru or lstm (as
+    hil and deploy take them), when no file of that name is here."""
+    if value in ARCHITECTURES and not Path(value).is_file():
+        value = WEIGHTS_DIR / f"{value}.json"
+    return load_model(value)
 
 
 def _shipped(name) -> Path:
@@ -448,7 +456,7 @@ def cmd_table(args) -> int:
 def cmd_robust(args) -> int:
     _positive("--runs", args.runs)
     _scored_seconds(args.seconds)
-    model = load_model(args.weights)
+    model = _load_weights(args.weights)
     doc = experiments.robustness(model, args.path, args.runs, args.seed, _config(args),
                                  args.seconds, log=_log)
     n = doc["nominal"]
@@ -461,7 +469,7 @@ def cmd_robust(args) -> int:
 
 
 def cmd_disturb(args) -> int:
-    model = load_model(args.weights)
+    model = _load_weights(args.weights)
     config = _config(args, experiments.DISTURB_Q, experiments.DISTURB_LAM)
     doc = experiments.disturb(model, args.seed, config, args.load_g)
     if args.plot:
@@ -692,7 +700,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train_all)
 
     p = sub.add_parser("evaluate", help="L2 errors of weights files on a log or fresh twin data")
-    p.add_argument("--weights", nargs="+", required=True)
+    p.add_argument("--weights", nargs="+", required=True, help="fc, gru, lstm or FILE.json")
     p.add_argument("--data", help="CSV/NPZ log (default: collect fresh twin data)")
     p.add_argument("--repeats", type=int, default=DEMO_DATA["repeats"])
     p.add_argument("--seed", type=int, default=DEMO_DATA["seed"])
@@ -710,7 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--json")
 
     p = sub.add_parser("track", help="closed loop on the twin: RMSE against a reference path")
-    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"))
+    p.add_argument("--weights", default="gru", help="fc, gru, lstm or FILE.json")
     p.add_argument("--path", default="eight", help="eight, pringle, line or FILE.csv")
     p.add_argument("--runs", type=int, default=1)
     p.add_argument("--seconds", type=float, default=None, help="path length (default: its own)")
@@ -720,7 +728,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_track)
 
     p = sub.add_parser("bench", help="time prediction, derivatives and the control step")
-    p.add_argument("--weights", nargs="+", help="weights files (default: the shipped three)")
+    p.add_argument("--weights", nargs="+",
+                   help="fc, gru, lstm or FILE.json (default: the shipped three)")
     p.add_argument("--horizon", type=int, default=3, help="N (the paper timed N = 3)")
     p.add_argument("--steps", type=int, default=5000, help="calls per median")
     p.add_argument("--seed", type=int, default=0)
@@ -735,7 +744,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("robust", help="RMSE on a stiffer, softer, loaded and noisier twin")
-    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"))
+    p.add_argument("--weights", default="gru", help="fc, gru, lstm or FILE.json")
     p.add_argument("--path", default="eight")
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--seconds", type=float, default=None)
@@ -743,7 +752,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_robust)
 
     p = sub.add_parser("disturb", help="the paper's 137 g load and EM disturbance experiment")
-    p.add_argument("--weights", default=str(WEIGHTS_DIR / "gru.json"))
+    p.add_argument("--weights", default="gru", help="fc, gru, lstm or FILE.json")
     p.add_argument("--load-g", type=float, default=experiments.LOAD_G)
     p.add_argument("--plot", help="write the disturbance figure here (PNG, needs matplotlib)")
     controller_options(p)

@@ -370,3 +370,11 @@ def test_data_beyond_float32_are_refused_before_training(log_csv, tmp_path):
     assert_clean_error(run("train", "--model", "fc", "--data", huge, "--out", out),
                        f"{huge}: row 0 (0-based), column 'y0': ", "beyond float32's range")
     assert not out.exists()
+
+
+def test_the_shipped_weights_go_by_name_as_for_hil_and_deploy(tmp_path):
+    out = tmp_path / "t.json"
+    by_name = run("track", "--weights", "fc", "--seconds", 1.5, "--json", out)
+    assert by_name.returncode == 0, by_name.stderr
+    by_file = run("track", "--weights", "weights/fc.json", "--seconds", 1.5, "--json", "-")
+    assert json.loads(out.read_text())["rmse_mm"] == json.loads(by_file.stdout)["rmse_mm"]
