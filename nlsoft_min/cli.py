@@ -357,11 +357,9 @@ def cmd_bench(args) -> int:
 
 
 def _load_weights(value):
-    """The model in weights file ``value``, or in the shipped one named fc, gru or lstm (as
-    hil and deploy take them), when no file of that name is here."""
-    if value in ARCHITECTURES and not Path(value).is_file():
-        value = WEIGHTS_DIR / f"{value}.json"
-    return load_model(value)
+    """The model in weights file ``value``, or the shipped one named fc, gru or lstm
+    (deploy.weights_file, as hil and deploy take them)."""
+    return load_model(deploy.weights_file(str(value)))
 
 
 def _shipped(name) -> Path:

@@ -261,9 +261,9 @@ def from_csv(path, neutral_mm, seconds=None) -> Path:
     if t[-1] - t[0] > MAX_POINTS * DT_S and seconds is None:
         raise InputError(f"{path}: t spans {t[-1] - t[0]:g} s; paths of up to "
                          f"{MAX_POINTS * DT_S:g} s ({MAX_POINTS} samples): cut it with --seconds")
-    n = int(np.floor(min(t[-1] - t[0], MAX_POINTS * DT_S) / DT_S + 1e-6)) + 1  # on the grid
+    n = int(np.floor((t[-1] - t[0]) / DT_S + 1e-6)) + 1  # samples on the grid
     if seconds is not None:
-        n = min(n, len(_times(seconds)))
+        n = min(n, len(_times(seconds)))  # _times bounds it by MAX_POINTS
     grid = t[0] + np.arange(n) * DT_S  # (n,)
     if len(t) >= n and np.max(np.abs(t[:n] - grid)) <= _ON_GRID_TOL_S:
         y = y[:n]  # on the grid: the file's own values
