@@ -10,9 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nlsoft_min import load_model
-from nlsoft_min.controller import Controller, ControllerConfig
+from nlsoft_min.controller import MAX_WEIGHT, Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES
 from nlsoft_min.errors import InputError
+from nlsoft_min.experiments import run_path
 from nlsoft_min.model import N_OUTPUTS, W_SENSORS
 from nlsoft_min.plant import SoftActuator
 
@@ -107,13 +108,14 @@ BAD_WEIGHTS = [  # Q or Lambda of Eq. (cost) that ControllerConfig refuses, with
     {"Q": ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), "100")}, {"Q": (10**400, 1.0, 1.0)},
     {"Q": ((1.0, 2.0, 0.0), (2.0, 1.0, 0.0), (0.0, 0.0, 1.0))},  # symmetric, indefinite
     {"Lam": ((1.0, 2.0), (2.0, 1.0))},
+    {"Q": (1e13, 1.0, 1.0)}, {"Lam": ((1.0, 0.0), (0.0, 2e12))},  # beyond MAX_WEIGHT
 ]
 
 
 BAD_COUNTS = [  # horizons, iterations, barrier strength and stencil step that are refused
     {"N": "abc"}, {"N": 2.5}, {"N": True}, {"N": None}, {"Nc": "1"}, {"iterations": 1.5},
     {"N1": float("inf")}, {"iterations": 0}, {"s": None}, {"s": -1.0}, {"s": float("nan")},
-    {"eps": "1e-3"}, {"eps": 0.0}, {"eps": float("inf")},
+    {"eps": "1e-3"}, {"eps": 0.0}, {"eps": float("inf")}, {"s": 1e13},
 ]
 
 
@@ -138,6 +140,25 @@ def test_weights_as_arrays_or_semidefinite_matrices_are_taken():
     with pytest.raises(InputError) as e:  # an array's repr spans lines; the error does not
         ControllerConfig(Q=np.diag([1.0, 2.0, -3.0]))
     assert "\n" not in str(e.value) and "[ 0., 0., -3.]" in str(e.value)
+
+
+RX64_STEP_RAD = 5e-3  # the servo's resolution (0.29 deg): a smaller change is not a move
+
+
+@pytest.mark.parametrize("name,dtype", [("fc", np.float32), ("gru", np.float32),
+                                        ("gru", np.float64)])
+def test_the_heaviest_weights_allowed_control_as_the_defaults(name, dtype):
+    """Q, Lambda and s scaled up until Lambda is MAX_WEIGHT: J is 1e9 times larger, the
+    steps nearly the same (only TIE_TOL's absolute part changes), in float32 too."""
+    model = load_model(f"weights/{name}.json", dtype=dtype)
+    base = ControllerConfig()
+    c = MAX_WEIGHT / max(base.Lam)
+    heavy = ControllerConfig(Q=tuple(c * q for q in base.Q), Lam=tuple(c * w for w in base.Lam),
+                             s=c * base.s)
+    runs = [run_path(model, "eight", 0, config=k, seconds=3.0) for k in (base, heavy)]
+    assert all(r["faults"] == 0 and np.all(np.isfinite(r["u_rad"])) for r in runs)
+    assert np.max(np.abs(runs[0]["u_rad"] - runs[1]["u_rad"])) < RX64_STEP_RAD
+    assert np.ptp(runs[1]["u_rad"], axis=0).min() > 1.0  # it tracks: commands sweep a radian
 
 
 def test_full_and_diagonal_weights_give_the_same_cost_terms():

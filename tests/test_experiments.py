@@ -206,7 +206,8 @@ def test_table_disturb_robust_command_lines(tmp_path):
     assert "rejection_ratio" in doc and f"{doc['rejection_ratio']:.3f}" in r.stdout
     assert doc["Q"] == list(experiments.DISTURB_Q)  # the experiment's own default
     for q, said in (("1,x,1", "--Q '1,x,1'"), ("1,1", "Q = (1.0, 1.0)"),
-                    ("1,nan,1", "Q = (1.0, nan, 1.0)"), ("-1,1,1", "Q = (-1.0, 1.0, 1.0)")):
+                    ("1,nan,1", "Q = (1.0, nan, 1.0)"), ("-1,1,1", "Q = (-1.0, 1.0, 1.0)"),
+                    ("1e308,1,1", "Q = (1e+308, 1.0, 1.0): need 3 weights in [0, 1e+12]")):
         r = subprocess.run([sys.executable, "-m", "nlsoft_min", "track", "--seconds", "2",
                             f"--Q={q}"], capture_output=True, text=True, timeout=300)
         assert r.returncode == 2 and r.stderr.strip().splitlines() == [

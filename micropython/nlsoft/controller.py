@@ -33,6 +33,12 @@ from nlsoft.predictor import control_selections, predict_horizon
 from nlsoft.solver import newton_iteration, project
 
 FAULTS = ("sensors", "reference", "solver")
+# Largest Q, Lambda entry and barrier strength s: a million times the defaults' largest
+# (Lambda 1000). The solver is scale-free (J times c gives the same steps), and below this
+# J, g and H stay far inside float32's range on the board for any error in the
+# workspace: 1e12 * 3 outputs * 1000 steps * (1000 mm)^2 = 3e21. Larger weights
+# overflowed J to inf (1e308), and the line search then held the command for good.
+MAX_WEIGHT = 1e12
 # Share of the barrier width that commands keep clear of its poles: 0.15 deg of the
 # RX-64's 150 deg, below its 0.29 deg step. Nearer, the barrier's curvature (~1e6 at 1e-4)
 # makes the Newton step amplify round-off: a free golden replay of FC stencil-shared with
@@ -89,6 +95,8 @@ class ControllerConfig:
             if v is None or not math.isfinite(v) or v <= 0.0:
                 raise InputError(f"{name} = {getattr(self, name)!r}: need a finite number > 0")
             setattr(self, name, v)
+        if self.s > MAX_WEIGHT:
+            raise InputError(f"s = {self.s!r}: need at most {MAX_WEIGHT:g}")
         if not 1 <= self.N1 <= self.N2 <= self.N:
             raise InputError(f"need 1 <= N1 <= N2 <= N, got N1={self.N1} N2={self.N2} "
                              f"N={self.N}")
@@ -105,8 +113,9 @@ class ControllerConfig:
         for name, value, size in (("Q", self.Q, N_OUTPUTS), ("Lam", self.Lam, M_INPUTS)):
             if not _is_weight_matrix(value, size):
                 shown = " ".join(repr(value).split())  # one line, arrays too
-                raise InputError(f"{name} = {shown}: need {size} finite weights >= 0, or a "
-                                 f"symmetric positive semidefinite ({size}, {size}) matrix")
+                raise InputError(f"{name} = {shown}: need {size} weights in "
+                                 f"[0, {MAX_WEIGHT:g}], or a symmetric positive "
+                                 f"semidefinite ({size}, {size}) matrix of such entries")
         if self.r_rad is None:
             self.r_rad = tuple(hi - lo)
         if self.b_rad is None:
@@ -244,21 +253,22 @@ def _as_array(value, dtype):
 
 
 def _is_weight_matrix(value, size) -> bool:
-    """Q or Lambda of Eq. (cost): ``size`` finite diagonal weights >= 0, or a (size, size)
-    symmetric positive semidefinite matrix (anything else would reward some error)."""
+    """Q or Lambda of Eq. (cost): ``size`` diagonal weights in [0, MAX_WEIGHT], or a
+    (size, size) symmetric positive semidefinite matrix of entries no larger (anything
+    else would reward some error, or overflow J)."""
     rows = _sequence(value)
     if rows is None or len(rows) != size:
         return False
     diagonal = [_number(v) for v in rows]
     if all(w is not None for w in diagonal):
-        return all(math.isfinite(w) and w >= 0.0 for w in diagonal)
+        return all(0.0 <= w <= MAX_WEIGHT for w in diagonal)
     W = []  # (size, size)
     for row in rows:
         r = _sequence(row)
         if r is None or len(r) != size:
             return False
         W.append([_number(v) for v in r])
-    if any(w is None or not math.isfinite(w) for r in W for w in r):
+    if any(w is None or not -MAX_WEIGHT <= w <= MAX_WEIGHT for r in W for w in r):
         return False
     if any(W[i][j] != W[j][i] for i in range(size) for j in range(i)):
         return False
