@@ -237,24 +237,37 @@ def write_stage(p: Plan) -> None:
 def execute(p: Plan, dry_run=False, echo=print) -> None:
     """``echo`` the plan (``describe``); unless dry_run, stage the files and run every
     command, a failing one ending the deploy. Missing tools fail before anything."""
+    exe = {}  # tool name -> the executable that runs it
     if not dry_run:
-        if shutil.which("mpremote") is None:
+        exe["mpremote"] = find_tool("mpremote")
+        if exe["mpremote"] is None:
             raise InputError(MPREMOTE_HELP)
-        if p.compile and shutil.which("mpy-cross") is None:
-            raise InputError(MPY_CROSS_HELP)
+        if p.compile:
+            exe["mpy-cross"] = find_tool("mpy-cross")
+            if exe["mpy-cross"] is None:
+                raise InputError(MPY_CROSS_HELP)
     echo(describe(p), end="")
     if dry_run:
         return
     write_stage(p)
     for cmd in p.compile:
-        _run(cmd)
+        _run(cmd, exe[cmd[0]])
     for i, cmd in enumerate(p.commands):
-        _run(cmd, may_fail=i in p.optional)
+        _run(cmd, exe[cmd[0]], may_fail=i in p.optional)
 
 
-def _run(cmd, may_fail=False) -> None:
-    """Run cmd, its output shown; a failure is one line carrying the tool's last word."""
-    done = subprocess.run(cmd, stderr=subprocess.PIPE, text=True, errors="replace")
+def find_tool(name):
+    """The executable ``name`` on PATH, else beside the running nlsoft-min command: pip
+    puts the deploy extra's tools into the same bin folder, which a venv used without
+    activating it does not put on PATH. None if neither has it."""
+    beside = Path(sys.argv[0]).absolute().parent  # not resolved: a venv's bin holds links
+    return shutil.which(name) or shutil.which(name, path=str(beside))
+
+
+def _run(cmd, exe, may_fail=False) -> None:
+    """Run cmd with its tool's executable ``exe``, its output shown; a failure is one line
+    carrying the tool's last word."""
+    done = subprocess.run([exe, *cmd[1:]], stderr=subprocess.PIPE, text=True, errors="replace")
     said = done.stderr.strip().splitlines()
     if done.returncode != 0 and not may_fail:
         why = f": {said[-1].strip()}" if said else ""

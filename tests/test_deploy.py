@@ -197,6 +197,25 @@ def test_missing_tools_are_named_with_the_install_command(tmp_path):
     assert result.stdout == "" and not stage.exists()
 
 
+def test_tools_beside_the_command_are_found_off_path(tmp_path):
+    """A venv used without activating it: its bin, which holds nlsoft-min and the deploy
+    extra's tools, is not on PATH (here PATH is an empty folder)."""
+    venv_bin, log = tools(tmp_path, "mpremote", "mpy-cross"), tmp_path / "log"
+    command = venv_bin / "nlsoft-min"  # what pip writes for the console script
+    command.write_text(f"#!{sys.executable}\nimport sys\nfrom nlsoft_min.cli import main\n"
+                       "sys.exit(main())\n")
+    command.chmod(command.stat().st_mode | stat.S_IXUSR)
+    (tmp_path / "empty").mkdir()
+    env = {**os.environ, "PATH": str(tmp_path / "empty"), "DEPLOY_LOG": str(log)}
+    stage = tmp_path / "stage"
+    result = subprocess.run([str(command), "deploy", "--port", PORT, "--mpy", "--stage",
+                             str(stage), "--seconds", "1.0"], capture_output=True, text=True,
+                            env=env, timeout=300)
+    assert result.returncode == 0, result.stderr
+    commands = expected_text(stage, n_points=120, mpy=True).split("commands:\n")[1]
+    assert log.read_text().splitlines() == commands.splitlines()
+
+
 def test_a_board_that_cannot_be_reached_is_one_line_with_mpremotes_reason(tmp_path):
     """mpremote's own complaint goes into the one error line, not beside it."""
     bin_dir = tools(tmp_path, "mpremote")
