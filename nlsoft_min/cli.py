@@ -836,7 +836,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     global _json_stdout
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra and hasattr(args, "files") and not any(a.startswith("-") for a in extra):
+        # golden verify --steps 2 FILE: argparse fills the files positional (nargs *) at the
+        # first option, empty, and leaves the files after it over
+        args.files += extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     _json_stdout = sys.stdout
     # With --json -, standard output carries the JSON alone (it parses); summaries to stderr.
     summary = sys.stderr if getattr(args, "json", None) == "-" else sys.stdout

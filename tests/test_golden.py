@@ -139,6 +139,18 @@ def test_golden_verify_command(tmp_path):
     assert json.loads(out.read_text())["episodes"][FILES[0].name]["steps"] == 20
 
 
+def test_golden_files_may_follow_the_options(tmp_path):
+    out = tmp_path / "report.json"
+    done = cli("golden", "verify", "--steps", "2", str(FILES[0]), str(FILES[1]), "--json",
+               str(out), "--runtimes", "nlsoft_min")
+    assert done.returncode == 0, done.stderr
+    episodes = json.loads(out.read_text())["episodes"]
+    assert sorted(episodes) == sorted(f.name for f in FILES[:2])
+    assert all(e["steps"] == 2 for e in episodes.values())
+    done = cli("golden", "verify", "--steps", "2", str(FILES[0]), "--bogus")
+    assert done.returncode == 2 and "unrecognized arguments" in done.stderr
+
+
 @pytest.mark.parametrize("args, message", [
     (("golden", "verify", "nope.json"), "nope.json: cannot read golden file"),
     (("golden", "verify", "weights/fc.json"), "weights/fc.json: not an nlsoft-min golden"),
