@@ -111,8 +111,13 @@ def _file_options(args):
     for name in OUTPUT_FILES + ("out", "data", "weights", "path", "files"):
         value = getattr(args, name, None)
         for v in value if isinstance(value, list) else [value]:
-            if isinstance(v, (str, Path)) and str(v) not in ("", "-"):
-                named.append((f"--{name}", Path(v)))
+            if not isinstance(v, (str, Path)) or str(v) in ("", "-"):
+                continue
+            if name == "path" and not str(v).lower().endswith(".csv"):
+                continue  # a path's name (eight, ...), not a file (trajectories.make)
+            if name == "weights" and str(v) in ARCHITECTURES:
+                v = deploy.WEIGHTS_DIR / f"{v}.json"  # a shipped model (deploy.weights_file)
+            named.append((f"--{name}", Path(v)))
     if getattr(args, "func", None) is cmd_train_all:  # the weights it writes
         for model in args.models or ARCHITECTURES:
             named.append(("--out-dir", Path(args.out_dir) / f"{model}.json"))

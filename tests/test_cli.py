@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from helpers import assert_clean_error
 
-from nlsoft_min import data
+from nlsoft_min import cli, data
+from nlsoft_min.errors import InputError
 
 
 def run(*args, cwd=None):
@@ -339,6 +340,18 @@ def test_an_output_that_is_also_another_options_file_is_refused(log_csv, tmp_pat
                        "also given as --files")
     assert golden_file.read_text() == "{}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.json", "log.csv"]
+
+
+def test_the_same_file_check_knows_path_and_model_names(tmp_path):
+    """--path eight is a path's name and --weights fc the shipped weights file, checked in
+    process (a regression here would write the report over weights/fc.json)."""
+    parse = cli.build_parser().parse_args
+    with pytest.raises(InputError, match="--json weights/fc.json: also given as --weights"):
+        cli._check_distinct(parse(["evaluate", "--weights", "fc", "--json", "weights/fc.json"]))
+    cli._check_distinct(parse(["track", "--weights", "fc", "--json", "fc"]))  # ./fc is not it
+    done = run("track", "--path", "eight", "--seconds", "2", "--json", "eight", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "eight").read_text())["path"] == "eight"
 
 
 def test_an_empty_file_name_and_the_servo_limits_as_plant_keys_are_refused(tmp_path):
