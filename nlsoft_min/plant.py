@@ -270,24 +270,27 @@ class SoftActuator:
         k_hyst = K_HYST_N_MM * p.hysteresis_scale
         k_creep = (K_CREEP_N_MM * p.creep_scale)[None, :, None]  # (1, 2, 1)
         gravity_n = -load_kg * G_MM_S2 / 1000.0 * np.array([0.0, 0.0, 1.0])  # (1|B, 3)
+        tau_creep_s = TAU_CREEP_S[None, :, None]  # (1, 2, 1)
+        # The loop runs ~90,000 times a minute of data on arrays of a few numbers, so it
+        # calls the ufuncs themselves: np.sum and np.clip add more time than they compute.
+        add, lo, hi = np.add.reduce, -p.servo_speed_rad_s, p.servo_speed_rad_s
         with np.errstate(over="ignore", invalid="ignore"):  # a divergence is reported below
             for _ in range(n_sub):
-                rate = np.clip((goal - s.theta) / p.servo_lag_s, -p.servo_speed_rad_s,
-                               p.servo_speed_rad_s)
+                rate = np.minimum(np.maximum((goal - s.theta) / p.servo_lag_s, lo), hi)
                 s.theta = s.theta + h * rate
                 tension, unit = tendon_tension(s.theta, s.x)
-                hardening = 1.0 + np.sum(s.x * s.x, axis=1, keepdims=True) / X_HARDEN_MM**2
-                force = (np.sum(tension[:, :, None] * unit, axis=1)  # tendons
+                hardening = 1.0 + add(s.x * s.x, axis=1, keepdims=True) / X_HARDEN_MM**2
+                force = (add(tension[:, :, None] * unit, axis=1)  # tendons
                          - k_mesh * hardening * s.x  # hardening elastic mesh
                          - C_MESH_N_S_MM * (1.0 + np.abs(s.v) / V_DAMP_MM_S) * s.v
                          - k_hyst * s.z  # Bouc-Wen
-                         - np.sum(s.q, axis=1)  # creep
+                         - add(s.q, axis=1)  # creep
                          + gravity_n)
                 s.v = s.v + h * 1000.0 * force / mass_kg  # N/kg = m/s^2 -> mm/s^2
                 s.x = s.x + h * s.v
                 s.z = s.z + h * s.v * (BW_A - (BW_BETA * np.sign(s.v * s.z) + BW_GAMMA)
                                        * np.abs(s.z))
-                s.q = s.q + h * (k_creep * s.v[:, None, :] - s.q / TAU_CREEP_S[None, :, None])
+                s.q = s.q + h * (k_creep * s.v[:, None, :] - s.q / tau_creep_s)
         if not (np.all(np.isfinite(s.x)) and np.all(np.isfinite(s.v))):
             raise InputError(f"the twin's integration diverged: its parameters "
                              f"({changed_params(p)}) are outside its working range")
@@ -363,7 +366,7 @@ def tendon_tension(theta, x):
     THETA_SLACK_RAD; it pulls with K_TENDON_N_MM per mm of stretch and never pushes.
     """
     d = ANCHOR_MM[None, :, :] - x[:, None, :]  # (B, m, 3)
-    length = np.sqrt(np.sum(d * d, axis=2))  # (B, m)
+    length = np.sqrt(np.add.reduce(d * d, axis=2))  # (B, m); np.sum's wrapper costs more
     free_len = ANCHOR_LEN_MM - R_SPOOL_MM * (theta - THETA_SLACK_RAD)  # (B, m)
     tension = K_TENDON_N_MM * np.maximum(0.0, length - free_len)  # slack: no push
     return tension, d / length[:, :, None]

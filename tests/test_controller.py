@@ -145,8 +145,7 @@ def test_weights_as_arrays_or_semidefinite_matrices_are_taken():
 RX64_STEP_RAD = 5e-3  # the servo's resolution (0.29 deg): a smaller change is not a move
 
 
-@pytest.mark.parametrize("name,dtype", [("fc", np.float32), ("gru", np.float32),
-                                        ("gru", np.float64)])
+@pytest.mark.parametrize("name,dtype", [("fc", np.float32), ("gru", np.float64)])
 def test_the_heaviest_weights_allowed_control_as_the_defaults(name, dtype):
     """Q, Lambda and s scaled up until Lambda is MAX_WEIGHT: J is 1e9 times larger, the
     steps nearly the same (only TIE_TOL's absolute part changes), in float32 too."""

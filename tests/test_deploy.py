@@ -206,7 +206,8 @@ def test_tools_beside_the_command_are_found_off_path(tmp_path):
                        "sys.exit(main())\n")
     command.chmod(command.stat().st_mode | stat.S_IXUSR)
     (tmp_path / "empty").mkdir()
-    env = {**os.environ, "PATH": str(tmp_path / "empty"), "DEPLOY_LOG": str(log)}
+    env = {**os.environ, "PATH": str(tmp_path / "empty"), "DEPLOY_LOG": str(log),
+           "PYTHONPATH": str(ROOT)}  # this checkout's nlsoft_min, wherever it is installed
     stage = tmp_path / "stage"
     result = subprocess.run([str(command), "deploy", "--port", PORT, "--mpy", "--stage",
                              str(stage), "--seconds", "1.0"], capture_output=True, text=True,
