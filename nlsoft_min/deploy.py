@@ -257,10 +257,10 @@ def execute(p: Plan, dry_run=False, echo=print) -> None:
 
 
 def find_tool(name):
-    """The executable ``name`` on PATH, else beside the running nlsoft-min command: pip
-    puts the deploy extra's tools into the same bin folder, which a venv used without
-    activating it does not put on PATH. None if neither has it."""
-    beside = Path(sys.argv[0]).absolute().parent  # not resolved: a venv's bin holds links
+    """The executable ``name`` on PATH, else beside this Python: pip puts the deploy
+    extra's tools into the interpreter's bin folder, which a venv used without activating
+    it does not put on PATH. None if neither has it."""
+    beside = Path(sys.executable).parent  # not resolved: a venv's python is a link
     return shutil.which(name) or shutil.which(name, path=str(beside))
 
 

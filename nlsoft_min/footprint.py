@@ -44,7 +44,6 @@ import contextlib
 import json
 import os
 import platform
-import shutil
 import statistics
 import subprocess
 import sys
@@ -66,7 +65,7 @@ from nlsoft_min import (
     predictor,
     solver,
 )
-from nlsoft_min.deploy import MPY_CROSS_HELP
+from nlsoft_min.deploy import MPY_CROSS_HELP, find_tool
 from nlsoft_min.errors import InputError
 from nlsoft_min.model import FLASH_LIMIT_BYTES, load_model
 
@@ -143,7 +142,7 @@ def weights_report() -> dict:
 def mpy_report() -> dict:
     """micropython/nlsoft compiled by mpy-cross -march=xtensawin into a temporary folder:
     .py and .mpy bytes per module and in total; InputError if mpy-cross is missing."""
-    exe = shutil.which("mpy-cross")
+    exe = find_tool("mpy-cross")
     if exe is None:
         raise InputError(MPY_CROSS_HELP)
     version = subprocess.run([exe, "--version"], capture_output=True, text=True).stdout

@@ -6,6 +6,8 @@ import os
 import stat
 import subprocess
 import sys
+import sysconfig
+import venv
 from pathlib import Path
 
 import numpy as np
@@ -30,14 +32,23 @@ FAKE_MPY_CROSS = ('#!/bin/sh\necho "mpy-cross $*" >> "$DEPLOY_LOG"\n'
                   'while [ $# -gt 0 ]; do [ "$1" = "-o" ] && echo mpy > "$2"; shift; done\n')
 
 
-def run(*args, path_env=None, log=None):
+def run(*args, path_env=None, log=None, python=sys.executable):
     env = dict(os.environ)
     if path_env is not None:
         env["PATH"] = path_env
     if log is not None:
         env["DEPLOY_LOG"] = str(log)
-    return subprocess.run([sys.executable, "-m", "nlsoft_min", "deploy", *map(str, args)],
+    if python != sys.executable:  # a bare venv: this checkout and numpy on its path
+        env["PYTHONPATH"] = os.pathsep.join([str(ROOT), sysconfig.get_paths()["purelib"]])
+    return subprocess.run([str(python), "-m", "nlsoft_min", "deploy", *map(str, args)],
                           capture_output=True, text=True, env=env, timeout=300)
+
+
+def bare_python(tmp_path):
+    """The python of a new venv with nothing installed: deploy looks for its tools beside
+    the interpreter too, and this suite's own venv holds mpy-cross (the test extra)."""
+    venv.EnvBuilder(with_pip=False, symlinks=True).create(tmp_path / "venv")
+    return tmp_path / "venv" / "bin" / "python"
 
 
 def tools(tmp_path, *names):
@@ -188,30 +199,26 @@ def test_a_carry_state_model_is_refused(tmp_path):
 
 
 def test_missing_tools_are_named_with_the_install_command(tmp_path):
-    stage = tmp_path / "stage"
-    result = run("--port", PORT, "--stage", stage, path_env=str(tmp_path))
+    stage, python = tmp_path / "stage", bare_python(tmp_path)
+    result = run("--port", PORT, "--stage", stage, path_env=str(tmp_path), python=python)
     assert_clean_error(result, "mpremote is not installed", 'pip install -e ".[deploy]"')
     result = run("--port", PORT, "--stage", stage, "--mpy",
-                 path_env=str(tools(tmp_path, "mpremote")))
+                 path_env=str(tools(tmp_path, "mpremote")), python=python)
     assert_clean_error(result, "mpy-cross is not installed", 'pip install -e ".[deploy]"')
     assert result.stdout == "" and not stage.exists()
 
 
-def test_tools_beside_the_command_are_found_off_path(tmp_path):
-    """A venv used without activating it: its bin, which holds nlsoft-min and the deploy
+def test_tools_beside_the_interpreter_are_found_off_path(tmp_path):
+    """A venv used without activating it: its bin, which holds its python and the deploy
     extra's tools, is not on PATH (here PATH is an empty folder)."""
-    venv_bin, log = tools(tmp_path, "mpremote", "mpy-cross"), tmp_path / "log"
-    command = venv_bin / "nlsoft-min"  # what pip writes for the console script
-    command.write_text(f"#!{sys.executable}\nimport sys\nfrom nlsoft_min.cli import main\n"
-                       "sys.exit(main())\n")
-    command.chmod(command.stat().st_mode | stat.S_IXUSR)
+    python, log = bare_python(tmp_path), tmp_path / "log"
+    tools(tmp_path, "mpremote", "mpy-cross")
+    for name in ("mpremote", "mpy-cross"):
+        (tmp_path / "bin" / name).rename(python.parent / name)
     (tmp_path / "empty").mkdir()
-    env = {**os.environ, "PATH": str(tmp_path / "empty"), "DEPLOY_LOG": str(log),
-           "PYTHONPATH": str(ROOT)}  # this checkout's nlsoft_min, wherever it is installed
     stage = tmp_path / "stage"
-    result = subprocess.run([str(command), "deploy", "--port", PORT, "--mpy", "--stage",
-                             str(stage), "--seconds", "1.0"], capture_output=True, text=True,
-                            env=env, timeout=300)
+    result = run("--port", PORT, "--mpy", "--stage", stage, "--seconds", 1.0,
+                 path_env=str(tmp_path / "empty"), log=log, python=python)
     assert result.returncode == 0, result.stderr
     commands = expected_text(stage, n_points=120, mpy=True).split("commands:\n")[1]
     assert log.read_text().splitlines() == commands.splitlines()
