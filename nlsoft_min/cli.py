@@ -106,7 +106,8 @@ MAX_HORIZON = 1000
 
 
 def _file_options(args):
-    """(option, path) for every file a command reads or writes (not stdout's "-")."""
+    """(option, path) for every file a command reads or writes (not stdout's "-"); the
+    files it reads when no option names them carry what they are instead of an option."""
     named = []
     for name in OUTPUT_FILES + ("out", "data", "weights", "path", "files"):
         value = getattr(args, name, None)
@@ -116,11 +117,20 @@ def _file_options(args):
             if name == "path" and not str(v).lower().endswith(".csv"):
                 continue  # a path's name (eight, ...), not a file (trajectories.make)
             if name == "weights" and str(v) in ARCHITECTURES:
-                v = deploy.WEIGHTS_DIR / f"{v}.json"  # a shipped model (deploy.weights_file)
+                v = WEIGHTS_DIR / f"{v}.json"  # a shipped model (deploy.weights_file)
             named.append((f"--{name}", Path(v)))
-    if getattr(args, "func", None) is cmd_train_all:  # the weights it writes
+    func = getattr(args, "func", None)
+    if func is cmd_train_all:  # the weights it writes
         for model in args.models or ARCHITECTURES:
             named.append(("--out-dir", Path(args.out_dir) / f"{model}.json"))
+    reads = {cmd_table: ARCHITECTURES, cmd_footprint: ARCHITECTURES,  # shipped, by name
+             cmd_demo: (DEMO_RUN["weights"],),
+             cmd_bench: () if getattr(args, "weights", None) else ARCHITECTURES}
+    named += [("one of the shipped weights it reads", WEIGHTS_DIR / f"{m}.json")
+              for m in reads.get(func, ())]
+    if func is cmd_golden and args.action == "verify" and not args.files:
+        named += [("one of the golden files it reads", f)
+                  for f in sorted(golden.GOLDEN_DIR.glob("*.json"))]
     return named
 
 
@@ -133,8 +143,8 @@ def _check_distinct(args) -> None:
             continue
         for other, other_path in named[:i] + named[i + 1:]:
             if path.resolve() == other_path.resolve():
-                raise InputError(f"{option} {path}: also given as {other}; give each its "
-                                 "own file")
+                also = f"given as {other}" if other.startswith("--") else other
+                raise InputError(f"{option} {path}: also {also}; give each its own file")
 
 
 def _check_common(args) -> None:
@@ -564,6 +574,9 @@ def cmd_demo(args) -> int:
 
 def cmd_golden(args) -> int:
     if args.action == "record":
+        if args.files:
+            raise InputError(f"golden record {' '.join(args.files)}: record takes no files "
+                             "(it writes every episode into --out-dir)")
         for path in golden.record(args.out_dir, log=_log):
             _log(f"wrote {path}")
         return 0
@@ -843,11 +856,12 @@ def main(argv=None) -> int:
     global _json_stdout
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
-    if extra and hasattr(args, "files") and not any(a.startswith("-") for a in extra):
+    if getattr(args, "func", None) is cmd_golden and args.action == "verify":
         # golden verify --steps 2 FILE: argparse fills the files positional (nargs *) at the
         # first option, empty, and leaves the files after it over
-        args.files += extra
-    elif extra:
+        args.files += [a for a in extra if not a.startswith("-")]
+        extra = [a for a in extra if a.startswith("-")]
+    if extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     _json_stdout = sys.stdout
     # With --json -, standard output carries the JSON alone (it parses); summaries to stderr.

@@ -349,6 +349,16 @@ def test_the_same_file_check_knows_path_and_model_names(tmp_path):
     with pytest.raises(InputError, match="--json weights/fc.json: also given as --weights"):
         cli._check_distinct(parse(["evaluate", "--weights", "fc", "--json", "weights/fc.json"]))
     cli._check_distinct(parse(["track", "--weights", "fc", "--json", "fc"]))  # ./fc is not it
+    for words, what in ((["bench", "--json", "weights/lstm.json"], "shipped weights"),
+                        (["table", "--json", "weights/fc.json"], "shipped weights"),
+                        (["demo", "--json", "weights/gru.json"], "shipped weights"),
+                        (["footprint", "--json", "weights/gru.json"], "shipped weights"),
+                        (["golden", "verify", "--json", "tests/golden/fc_chain.json"],
+                         "golden files")):  # the files they read when none is given
+        with pytest.raises(InputError, match=f"{words[-1]}: also one of the {what} it reads"):
+            cli._check_distinct(parse(words))
+    cli._check_distinct(parse(["bench", "--weights", "lstm", "--json", "weights/fc.json"]))
+    cli._check_distinct(parse(["demo", "--json", "weights/fc.json"]))  # it reads the GRU only
     done = run("track", "--path", "eight", "--seconds", "2", "--json", "eight", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert json.loads((tmp_path / "eight").read_text())["path"] == "eight"

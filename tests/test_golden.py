@@ -148,7 +148,14 @@ def test_golden_files_may_follow_the_options(tmp_path):
     assert sorted(episodes) == sorted(f.name for f in FILES[:2])
     assert all(e["steps"] == 2 for e in episodes.values())
     done = cli("golden", "verify", "--steps", "2", str(FILES[0]), "--bogus")
-    assert done.returncode == 2 and "unrecognized arguments" in done.stderr
+    assert done.returncode == 2 and "error: unrecognized arguments: --bogus\n" in done.stderr
+    for args, said in (((str(FILES[0]), "--out-dir", str(tmp_path)),
+                         f"golden record {FILES[0]}: record takes no files"),
+                        (("--out-dir", str(tmp_path), str(FILES[0])),
+                         f"unrecognized arguments: {FILES[0]}")):
+        done = cli("golden", "record", *args)
+        assert done.returncode == 2 and said in done.stderr, done.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report.json"]  # nothing recorded
 
 
 @pytest.mark.parametrize("args, message", [
