@@ -33,7 +33,7 @@ from nlsoft.predictor import control_selections, predict_horizon
 from nlsoft.solver import newton_iteration, project
 
 FAULTS = ("sensors", "reference", "solver")
-# Largest Q, Lambda entry and barrier strength s: a million times the defaults' largest
+# Largest Q, Lambda entry and barrier strength s: a billion times the defaults' largest
 # (Lambda 1000). The solver is scale-free (J times c gives the same steps), and below this
 # J, g and H stay far inside float32's range on the board for any error in the
 # workspace: 1e12 * 3 outputs * 1000 steps * (1000 mm)^2 = 3e21. Larger weights
