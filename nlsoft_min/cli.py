@@ -512,7 +512,7 @@ def cmd_disturb(args) -> int:
 def cmd_figures(args) -> int:
     from nlsoft_min import figures
     out = check_folder(f"--out {args.out}", args.out)
-    figures._pyplot()  # fail early, with one line, when matplotlib is missing
+    figures.pyplot()  # fail early, with one line, when matplotlib is missing
     gru = load_model(_shipped("gru"))
     written = [figures.hysteresis_loop(out / "hysteresis.png", args.seed)]
     _log("figures: model predictions on fresh twin data ...")
@@ -542,7 +542,7 @@ def cmd_demo(args) -> int:
             raise InputError(f"--json {args.json}: the demo writes {target} there")
     from nlsoft_min import figures
     try:
-        figures._pyplot()
+        figures.pyplot()
         no_plot = None
     except InputError as e:  # matplotlib is an optional extra: the demo goes on without
         no_plot = str(e)

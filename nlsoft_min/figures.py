@@ -33,7 +33,7 @@ SIZE_LOOP_IN = (5.5, 4.5)
 SIZE_PRED_IN = (7.0, 6.0)
 
 
-def _pyplot():
+def pyplot():
     """matplotlib.pyplot on the non-interactive Agg backend; InputError if not installed."""
     try:
         import matplotlib
@@ -67,7 +67,7 @@ def tracking_3d(run: dict, path_png: str | os.PathLike, title: str = "") -> Path
         path_png: the PNG to write.
         title: figure title (none if empty).
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig = plt.figure(figsize=SIZE_3D_IN)
     ax = fig.add_subplot(projection="3d")
     for key, label, style in (("reference_mm", "reference", "k--"),
@@ -96,7 +96,7 @@ def disturbance(result: dict, path_png: str | os.PathLike) -> Path:
             [rad] and "sensors" (T, 11) [normalised].
         path_png: the PNG to write.
     """
-    plt = _pyplot()
+    plt = pyplot()
     runs = result["runs"]
     closed, opened, undisturbed = runs["closed"], runs["open"], runs["undisturbed"]
     dt_s = float(closed["dt_s"])
@@ -159,7 +159,7 @@ def hysteresis_loop(path_png: str | os.PathLike, seed: int = 0, period_s: float 
     """
     if not (np.isfinite(period_s) and period_s > 0.0):
         raise InputError(f"period_s = {period_s}: must be a positive number of seconds")
-    plt = _pyplot()
+    plt = pyplot()
     p = PlantParams(sensor_noise=0.0, sensor_drift=0.0, mocap_noise_mm=0.0)
     plant = SoftActuator(p, seed=seed)
     obs = plant.reset()
@@ -206,7 +206,7 @@ def predictions(model, dataset, path_png: str | os.PathLike, seconds: float = 10
     """
     if not (np.isfinite(seconds) and seconds > 0.0):
         raise InputError(f"seconds = {seconds}: must be a positive number of seconds")
-    plt = _pyplot()
+    plt = pyplot()
     X, Y, t = windows(dataset, model.n_d, model.d_d)  # (M, p), (M, n), (M,)
     if t.size == 0:
         raise InputError(f"dataset of {len(dataset)} rows: too short for a model with "

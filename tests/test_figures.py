@@ -115,7 +115,7 @@ def test_predictions_rejects_a_dataset_too_short(gru, twin_dataset, tmp_path):
 def test_pyplot_without_matplotlib_raises_input_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # makes `import matplotlib` fail
     with pytest.raises(InputError, match=r'pip install -e "\.\[plot\]"'):
-        figures._pyplot()
+        figures.pyplot()
 
 
 @pytest.mark.xdist_group("figures_module_fixtures")  # computed once
