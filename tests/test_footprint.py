@@ -10,6 +10,7 @@ import contextlib
 import io
 import json
 import math
+import shutil
 import types
 from pathlib import Path
 
@@ -178,7 +179,8 @@ def test_stencil_costs_more_multiply_adds_than_backprop(report):
 
 
 def test_missing_mpy_cross_is_one_line_naming_the_extra(monkeypatch):
-    monkeypatch.setattr(footprint.shutil, "which", lambda name: None)
+    monkeypatch.setattr(shutil, "which", lambda name, path=None: None)  # not on PATH, nor
+    # beside the interpreter (deploy.find_tool)
     with pytest.raises(InputError) as e:
         footprint.mpy_report()
     assert 'pip install -e ".[deploy]"' in str(e.value) and "\n" not in str(e.value)
