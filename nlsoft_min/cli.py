@@ -22,7 +22,7 @@ from nlsoft_min import data, deploy, experiments, footprint, golden, mpvm
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
-from nlsoft_min.files import atomic_open, check_folder
+from nlsoft_min.files import WEIGHTS_DIR, atomic_open, check_folder
 from nlsoft_min.model import (
     ARCHITECTURES,
     FLASH_LIMIT_BYTES,
@@ -37,7 +37,6 @@ from nlsoft_min.model import (
 from nlsoft_min.plant import check_mass
 from nlsoft_min.train import TrainConfig, check_data, evaluate, train
 
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"  # the shipped weights
 # `nlsoft-min train-all` collects this data set. With loads hung on and off (up to 150 g,
 # beyond the paper's 137 g) every model tracked the nominal twin as well or better, and
 # with 50 g hung on far better, than trained without (docs/results.md, "Robustness").

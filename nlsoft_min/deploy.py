@@ -42,13 +42,11 @@ import numpy as np
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import check_within_workspace, settle
+from nlsoft_min.files import MICROPYTHON_DIR, ROOT, WEIGHTS_DIR
 from nlsoft_min.model import ARCHITECTURES, load_model
 from nlsoft_min.plant import PlantParams, SoftActuator
 from nlsoft_min.trajectories import make_within
 
-ROOT = Path(__file__).resolve().parent.parent  # the repository
-MICROPYTHON_DIR = ROOT / "micropython"
-WEIGHTS_DIR = ROOT / "weights"
 STAGE_DIR = ROOT / "build" / "esp32"
 STAGE_MARKER = ".nlsoft-deploy"  # marks a staging folder this module may clear
 APP_FILES = ("rig.py", "config.py", "main.py")  # from micropython/, main.py last

@@ -1,4 +1,5 @@
-"""Writing files so that a failure never damages what is already on disk."""
+"""Where the repository keeps its files, and writing files so that a failure never
+damages what is already on disk."""
 
 from __future__ import annotations
 
@@ -8,6 +9,10 @@ import secrets
 from pathlib import Path
 
 from nlsoft_min.errors import InputError
+
+ROOT = Path(__file__).resolve().parent.parent  # the repository (an editable install's)
+WEIGHTS_DIR = ROOT / "weights"  # the shipped weights, weights/NAME.json
+MICROPYTHON_DIR = ROOT / "micropython"  # the port and the ESP32 application
 
 
 @contextlib.contextmanager

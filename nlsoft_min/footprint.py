@@ -67,12 +67,10 @@ from nlsoft_min import (
 )
 from nlsoft_min.deploy import MPY_CROSS_HELP, find_tool
 from nlsoft_min.errors import InputError
+from nlsoft_min.files import MICROPYTHON_DIR, WEIGHTS_DIR
 from nlsoft_min.model import FLASH_LIMIT_BYTES, load_model
 
-ROOT = Path(__file__).resolve().parent.parent
-MICROPYTHON_DIR = ROOT / "micropython"
 PACKAGE_DIR = MICROPYTHON_DIR / "nlsoft"
-WEIGHTS_DIR = ROOT / "weights"
 MODELS = golden.MODELS
 MODES = derivatives.MODES
 MARCH = "xtensawin"  # mpy-cross target: the ESP32's Xtensa LX6 (windowed ABI)

@@ -41,7 +41,7 @@ from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import LOAD_G, run_path
-from nlsoft_min.files import atomic_open, check_folder
+from nlsoft_min.files import MICROPYTHON_DIR, ROOT, atomic_open, check_folder
 from nlsoft_min.model import (
     M_INPUTS,
     N_OUTPUTS,
@@ -55,9 +55,7 @@ from nlsoft_min.plant import DT_S
 from nlsoft_min.trajectories import Y0_PER_Y2, eight
 from nlsoft_min.trajectories import Path as RefPath
 
-ROOT = Path(__file__).resolve().parent.parent
 GOLDEN_DIR = ROOT / "tests" / "golden"
-MICROPYTHON_DIR = ROOT / "micropython"
 MODELS = ("fc", "gru", "lstm")
 FORMAT = "nlsoft-min-golden"
 SEED = 3  # the twin's noise seed of every episode

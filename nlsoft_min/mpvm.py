@@ -20,8 +20,8 @@ import subprocess
 from pathlib import Path
 
 from nlsoft_min.errors import InputError
+from nlsoft_min.files import ROOT  # package.json and micropython/ are there
 
-ROOT = Path(__file__).resolve().parent.parent  # the repository (package.json, micropython/)
 NPM_PACKAGE = "@micropython/micropython-webassembly-pyscript"
 RUNNER = Path(__file__).resolve().parent / "mpvm.mjs"
 HEAP_BYTES = 8 * 1024 * 1024  # an ESP32-WROVER with PSRAM offers ~4 MB; 8 MB leaves room
