@@ -22,7 +22,7 @@ from nlsoft_min import data, deploy, experiments, footprint, golden, mpvm
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
-from nlsoft_min.files import WEIGHTS_DIR, atomic_open, check_folder
+from nlsoft_min.files import WEIGHTS_DIR, atomic_open, check_folder, shipped_weights
 from nlsoft_min.model import (
     ARCHITECTURES,
     FLASH_LIMIT_BYTES,
@@ -116,7 +116,7 @@ def _file_options(args):
             if name == "path" and not str(v).lower().endswith(".csv"):
                 continue  # a path's name (eight, ...), not a file (trajectories.make)
             if name == "weights" and str(v) in ARCHITECTURES:
-                v = WEIGHTS_DIR / f"{v}.json"  # a shipped model (deploy.weights_file)
+                v = shipped_weights(v)  # a model by name (deploy.weights_file)
             named.append((f"--{name}", Path(v)))
     func = getattr(args, "func", None)
     if func is cmd_train_all:  # the weights it writes
@@ -125,11 +125,10 @@ def _file_options(args):
     reads = {cmd_table: ARCHITECTURES, cmd_footprint: ARCHITECTURES,  # shipped, by name
              cmd_demo: (DEMO_RUN["weights"],),
              cmd_bench: () if getattr(args, "weights", None) else ARCHITECTURES}
-    named += [("one of the shipped weights it reads", WEIGHTS_DIR / f"{m}.json")
+    named += [("one of the shipped weights it reads", shipped_weights(m))
               for m in reads.get(func, ())]
     if func is cmd_golden and args.action == "verify" and not args.files:
-        named += [("one of the golden files it reads", f)
-                  for f in sorted(golden.GOLDEN_DIR.glob("*.json"))]
+        named += [("one of the golden files it reads", f) for f in golden.recorded_files()]
     return named
 
 
@@ -355,7 +354,7 @@ def cmd_track(args) -> int:
 def cmd_bench(args) -> int:
     _positive("--steps", args.steps)
     _horizon(args.horizon)
-    paths = args.weights or [WEIGHTS_DIR / f"{name}.json" for name in ARCHITECTURES]
+    paths = args.weights or [shipped_weights(name) for name in ARCHITECTURES]
     models = [_load_weights(p) for p in paths]  # validate every file first
     rows = [bench(m, args.horizon, args.steps, args.seed, log=_log) for m in models]
     print(f"median times [ms] on this host, N = {args.horizon}, {args.steps} calls each")
@@ -377,7 +376,7 @@ def _load_weights(value):
 
 
 def _shipped(name) -> Path:
-    p = WEIGHTS_DIR / f"{name}.json"
+    p = shipped_weights(name)
     if not p.exists():
         raise InputError(f"{p}: shipped weights missing (run `nlsoft-min train-all`)")
     return p

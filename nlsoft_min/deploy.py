@@ -42,7 +42,7 @@ import numpy as np
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import check_within_workspace, settle
-from nlsoft_min.files import MICROPYTHON_DIR, ROOT, WEIGHTS_DIR
+from nlsoft_min.files import MICROPYTHON_DIR, ROOT, shipped_weights
 from nlsoft_min.model import ARCHITECTURES, load_model
 from nlsoft_min.plant import PlantParams, SoftActuator
 from nlsoft_min.trajectories import make_within
@@ -89,7 +89,7 @@ def twin_neutral_mm(u0_rad, seed=TWIN_SEED) -> np.ndarray:
 
 def weights_file(name: str) -> Path:
     """A shipped model name (fc, gru, lstm) or a weights file, checked to exist."""
-    path = WEIGHTS_DIR / f"{name}.json" if name in ARCHITECTURES else Path(name)
+    path = shipped_weights(name) if name in ARCHITECTURES else Path(name)
     if not path.is_file():
         raise InputError(f"--weights {name}: no such weights file (shipped: "
                          f"{', '.join(ARCHITECTURES)}, or a FILE.json)")

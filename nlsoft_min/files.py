@@ -15,6 +15,11 @@ WEIGHTS_DIR = ROOT / "weights"  # the shipped weights, weights/NAME.json
 MICROPYTHON_DIR = ROOT / "micropython"  # the port and the ESP32 application
 
 
+def shipped_weights(name: str) -> Path:
+    """The shipped weights file of model ``name`` (fc, gru, lstm)."""
+    return WEIGHTS_DIR / f"{name}.json"
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, binary: bool = False):
     """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.

@@ -67,7 +67,7 @@ from nlsoft_min import (
 )
 from nlsoft_min.deploy import MPY_CROSS_HELP, find_tool
 from nlsoft_min.errors import InputError
-from nlsoft_min.files import MICROPYTHON_DIR, WEIGHTS_DIR
+from nlsoft_min.files import MICROPYTHON_DIR, shipped_weights
 from nlsoft_min.model import FLASH_LIMIT_BYTES, load_model
 
 PACKAGE_DIR = MICROPYTHON_DIR / "nlsoft"
@@ -126,7 +126,7 @@ def weights_report() -> dict:
     """Per shipped model: n_params, float32 bytes, whether they fit, JSON file bytes."""
     out = {}
     for name in MODELS:
-        path = WEIGHTS_DIR / f"{name}.json"
+        path = shipped_weights(name)
         m = load_model(path)
         out[name] = {"file": f"weights/{name}.json",
                      "n_params": m.n_params, "flash_bytes": m.flash_bytes,

@@ -330,10 +330,15 @@ def _results(stdout: str) -> dict:
     return out
 
 
+def recorded_files() -> list:
+    """The golden files in GOLDEN_DIR, what ``verify`` replays when given none."""
+    return sorted(GOLDEN_DIR.glob("*.json"))
+
+
 def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: bool = True,
            log=None) -> dict:
     """Replay golden files through the runtimes; the JSON of ``nlsoft-min golden verify``."""
-    files = sorted(GOLDEN_DIR.glob("*.json")) if files is None else [Path(f) for f in files]
+    files = recorded_files() if files is None else [Path(f) for f in files]
     if not files:
         raise InputError(f"{GOLDEN_DIR}: no golden files: run nlsoft-min golden record")
     unknown = sorted(set(runtimes) - set(RUNTIMES))

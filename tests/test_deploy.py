@@ -16,6 +16,7 @@ from helpers import assert_clean_error
 
 from nlsoft_min import deploy, mpvm
 from nlsoft_min.experiments import run_path
+from nlsoft_min.files import shipped_weights
 from nlsoft_min.model import load_model
 from nlsoft_min.plant import DT_S, PlantParams
 from nlsoft_min.trajectories import make
@@ -64,7 +65,7 @@ def tools(tmp_path, *names):
 
 def twin_neutral():
     """The neutral point a closed-loop run on the twin starts from (seed 0)."""
-    return run_path(load_model(deploy.WEIGHTS_DIR / "fc.json"), "point", 0, seconds=DT_S)["y0_mm"]
+    return run_path(load_model(shipped_weights("fc")), "point", 0, seconds=DT_S)["y0_mm"]
 
 
 def expected_text(stage, weights="gru", n_points=2400, neutral=None, mpy=False):
