@@ -57,6 +57,8 @@ OUTPUT_OPTIONS = ("--json", "--out", "--out-dir", "--markdown", "--csv", "--plot
 LONG_COMMANDS = {
     "nlsoft-min bench": ">60 s: 5,000 timed calls per median, per model and derivative mode",
     "nlsoft-min bench --json bench.json": ">60 s: as `nlsoft-min bench`",
+    "nlsoft-min collect --out FILE":
+        "15.4 s; the suite runs `collect --repeats 40 --seed 1 --max-load-g 0`, the same work",
     "nlsoft-min disturb": "6.9 s; the suite runs `disturb --weights W --seed S --json ...`",
     "nlsoft-min evaluate --weights weights/fc.json weights/gru.json weights/lstm.json":
         "5.4 s; `evaluate --weights weights/*.json`, run by the suite, evaluates them too",
@@ -75,6 +77,10 @@ LONG_COMMANDS = {
     "nlsoft-min table --runs 10 --Lam 500,500": ">60 s: as `table --runs 10`",
     "nlsoft-min track --weights weights/gru.json --path pringle --runs 2 --Lam 300,300":
         "9.7 s; the suite runs `track --runs 2 --Lam 2000,2000`, the same work",
+    "nlsoft-min track --weights W --path eight --runs 2":
+        "23.8 s; the suite runs `track --path eight --runs 2`, the same work",
+    "nlsoft-min train --model fc|gru|lstm --seed S --data FILE --folds 2 --out NAME.json":
+        "32.8 s: 2-fold training, on the one-repeat INPUT_LOG",
     "nlsoft-min train --model fc|gru|lstm --data FILE --folds 10 --out weights/NAME.json "
     "--json OUT": "44.1 s: 10-fold training, on the one-repeat INPUT_LOG",
     "nlsoft-min train --model gru --data FILE.csv --folds 10 --out weights/my_gru.json "
