@@ -77,6 +77,8 @@ LONG_COMMANDS = {
     "nlsoft-min table --runs 10 --Lam 500,500": ">60 s: as `table --runs 10`",
     "nlsoft-min track --weights weights/gru.json --path pringle --runs 2 --Lam 300,300":
         "9.7 s; the suite runs `track --runs 2 --Lam 2000,2000`, the same work",
+    "nlsoft-min track --weights W --path eight --runs 1":
+        "11.9 s; the suite runs `track --path eight --runs 2`, the same work and more",
     "nlsoft-min track --weights W --path eight --runs 2":
         "23.8 s; the suite runs `track --path eight --runs 2`, the same work",
     "nlsoft-min train --model fc|gru|lstm --seed S --data FILE --folds 2 --out NAME.json":
