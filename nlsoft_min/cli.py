@@ -115,9 +115,8 @@ def _file_options(args):
                 continue
             if name == "path" and not str(v).lower().endswith(".csv"):
                 continue  # a path's name (eight, ...), not a file (trajectories.make)
-            if name == "weights" and str(v) in ARCHITECTURES:
-                v = shipped_weights(v)  # a model by name (deploy.weights_file)
-            named.append((f"--{name}", Path(v)))
+            named.append((f"--{name}", deploy.weights_path(str(v)) if name == "weights"
+                          else Path(v)))
     func = getattr(args, "func", None)
     if func is cmd_train_all:  # the weights it writes
         for model in args.models or ARCHITECTURES:

@@ -87,9 +87,14 @@ def twin_neutral_mm(u0_rad, seed=TWIN_SEED) -> np.ndarray:
     return settle(SoftActuator(params, seed=seed), params.u_start_rad)[1]
 
 
+def weights_path(name: str) -> Path:
+    """The file a --weights value names: a shipped model's (fc, gru, lstm) or a path."""
+    return shipped_weights(name) if name in ARCHITECTURES else Path(name)
+
+
 def weights_file(name: str) -> Path:
     """A shipped model name (fc, gru, lstm) or a weights file, checked to exist."""
-    path = shipped_weights(name) if name in ARCHITECTURES else Path(name)
+    path = weights_path(name)
     if not path.is_file():
         raise InputError(f"--weights {name}: no such weights file (shipped: "
                          f"{', '.join(ARCHITECTURES)}, or a FILE.json)")
