@@ -34,10 +34,11 @@ from nlsoft.solver import newton_iteration, project
 
 FAULTS = ("sensors", "reference", "solver")
 # Largest Q, Lambda entry and barrier strength s: a billion times the defaults' largest
-# (Lambda 1000). The solver is scale-free (J times c gives the same steps), and below this
-# J, g and H stay far inside float32's range on the board for any error in the
-# workspace: 1e12 * 3 outputs * 1000 steps * (1000 mm)^2 = 3e21. Larger weights
-# overflowed J to inf (1e308), and the line search then held the command for good.
+# (Lambda 1000). The solver is nearly scale-free (J times c gives the same steps but for
+# solver.TIE_TOL's absolute term), and below this J, g and H stay far inside float32's
+# range on the board for any error in the workspace: 1e12 * 3 outputs * 1000 steps *
+# (1000 mm)^2 = 3e21. Larger weights overflowed J to inf (1e308), and the line search
+# then held the command for good.
 MAX_WEIGHT = 1e12
 # Share of the barrier width that commands keep clear of its poles: 0.15 deg of the
 # RX-64's 150 deg, below its 0.29 deg step. Nearer, the barrier's curvature (~1e6 at 1e-4)
