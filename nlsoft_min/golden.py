@@ -284,7 +284,8 @@ def _deviation(u, doc) -> float:
 
 def _micropython_cpython(files, steps):
     """Replay through micropython/nlsoft under CPython: {file name: result line}."""
-    cmd = [sys.executable, "replay.py"] + [str(f) for f in files]
+    # absolute: replay.py runs in micropython/, where a path relative to here is not
+    cmd = [sys.executable, "replay.py"] + [str(Path(f).resolve()) for f in files]
     if steps is not None:
         cmd += ["--steps", str(steps)]
     done = subprocess.run(cmd, cwd=MICROPYTHON_DIR, capture_output=True, text=True)

@@ -130,9 +130,11 @@ def cli(*args):
 
 
 def test_golden_verify_command(tmp_path):
+    """A path relative to the working directory, which replay.py (run in micropython/)
+    does not share: it once failed there with a traceback."""
     out = tmp_path / "report.json"
-    done = cli("golden", "verify", str(FILES[0]), "--steps", "20", "--runtimes",
-               "nlsoft_min", "micropython-cpython", "--json", str(out))
+    done = cli("golden", "verify", str(FILES[0].relative_to(golden.ROOT)), "--steps", "20",
+               "--runtimes", "nlsoft_min", "micropython-cpython", "--json", str(out))
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["passed"] and summary["files"] == 1
