@@ -44,7 +44,9 @@ SHIPPED_DATA = {"repeats": 40, "seed": 1, "max_load_g": 150.0}
 # Training seeds of the shipped weights. On the unloaded data set, GRUs trained with seeds
 # 0 and 1 sent servo 1 into its slack range in the first Newton steps on the Eight and
 # stayed stuck there; seed 2's tracked (docs/results.md). The seed was the only difference.
-SHIPPED_SEEDS = {"fc": 0, "gru": 2, "lstm": 0}
+# The LSTM of seed 0 did not reject the 137 g load; seed 1's does (trained on the AMD EPYC
+# host; on it seed 0's did not track at all, and seed 2's did not reject the load either).
+SHIPPED_SEEDS = {"fc": 0, "gru": 2, "lstm": 1}
 DEMO_DATA = {"repeats": 2, "seed": 2026}  # a fresh twin run, unseen in training
 DEMO_RUN = {"weights": "gru", "path": "eight", "seconds": 20.0}  # `nlsoft-min demo`
 TABLE_BEGIN, TABLE_END = "<!-- table1:begin -->", "<!-- table1:end -->"  # docs/results.md

@@ -153,11 +153,12 @@ def test_disturb_compares_closed_and_open_loop(gru_disturbed):
 @pytest.mark.xdist_group("gru_disturbed")
 def test_the_disturbance_settings_reject_the_load_without_chatter(gru_disturbed):
     """Q = DISTURB_Q (y0 all but free, as the authors' FC script) and Lambda = DISTURB_LAM:
-    FC's and the GRU's closed loops keep y2 within half its open-loop drop, and the GRU's
-    y2 ripples while loaded less than twice as much as unloaded. With the tracking
+    every shipped model's closed loop keeps y2 within half its open-loop drop, and the
+    GRU's y2 ripples while loaded less than twice as much as unloaded. With the tracking
     Lambda = 1000 it chatters: more than four times."""
     from nlsoft_min.experiments import DISTURB_LAM, DISTURB_Q, disturb
-    docs = {"fc": disturb(load_model("weights/fc.json"), seed=0), "gru": gru_disturbed}
+    docs = {"fc": disturb(load_model("weights/fc.json"), seed=0), "gru": gru_disturbed,
+            "lstm": disturb(load_model("weights/lstm.json"), seed=0)}
     for name, doc in docs.items():
         assert doc["Q"] == list(DISTURB_Q) and doc["Lam"] == list(DISTURB_LAM)
         assert doc["rejection_ratio"] <= 0.5 and doc["faults"] == 0, (name, doc)
