@@ -92,6 +92,8 @@ LONG_COMMANDS = {
     "nlsoft-min train-all": ">60 s: collects the shipped data set, trains fc, gru and lstm",
     "nlsoft-min train-all --json train_all.json": ">60 s: as `nlsoft-min train-all`",
     "nlsoft-min train-all [--models gru]": ">60 s: the shipped data set, one training",
+    "nlsoft-min train-all --models lstm --seed 1":
+        ">60 s: 18 min 21 s on the AMD EPYC host, another job beside: the LSTM's 10 folds",
 }
 
 
