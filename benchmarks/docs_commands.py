@@ -67,6 +67,8 @@ LONG_COMMANDS = {
     "nlsoft-min golden record": "11.5 s: records twelve closed-loop episodes",
     "nlsoft-min golden verify": ">60 s: every golden episode replayed in every runtime",
     "nlsoft-min golden verify --json report.json": ">60 s: as `nlsoft-min golden verify`",
+    "nlsoft-min golden verify tests/golden/lstm_*.json":
+        ">60 s: 15 min 0 s on the AMD EPYC host, other jobs beside: the LSTM's 4 episodes",
     "nlsoft-min hil --simulate-device --rate 0":
         "10.1 s: the whole Eight; the suite runs the 9 s one (`--seconds 9 ... --json`)",
     "nlsoft-min robust --runs 3": "57.5 s: three runs on each variant of the twin",
