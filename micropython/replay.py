@@ -7,7 +7,8 @@ the recorded ones. ``nlsoft-min golden verify`` runs it under CPython
 interpreter (``replay.main_async([...], steps, parts)`` as an asyncio task, backend
 purenp; ``parts`` "free", "step" or both). Each file gives one JSON line: file, model,
 mode, backend, steps, and of the parts run max_abs_du_rad and step_ms (free replay:
-mean per control step), step_max_abs_du_rad (each step from the recorded state).
+mean per control step), step_max_abs_du_rad (each step from the recorded state); or,
+if the replay of a file raised, file and error.
 Not copied to the board (``nlsoft-min deploy``).
 """
 
@@ -102,6 +103,12 @@ def _report(path, doc, u, u_step, total_us):
     print(json.dumps(line))
 
 
+def _error(path, e):
+    """One JSON line for a file whose replay raised (a MemoryError on a small heap, a
+    file the port cannot run): the file and the exception, so that the others go on."""
+    print(json.dumps({"file": path.split("/")[-1], "error": "%s: %s" % (type(e).__name__, e)}))
+
+
 def _load(path):
     with open(path) as f:
         return json.load(f)
@@ -110,12 +117,16 @@ def _load(path):
 def main(paths, steps=None):
     """CPython: replay each file, one JSON line each."""
     for path in paths:
-        doc = _load(path)
-        u, total_us = [], 0
-        for u_k, dt_us in steps_of(doc, steps):
-            u.append(u_k)
-            total_us += dt_us
-        u_step = [u_k for u_k, _ in steps_of(doc, steps, recorded_state=True)]
+        try:
+            doc = _load(path)
+            u, total_us = [], 0
+            for u_k, dt_us in steps_of(doc, steps):
+                u.append(u_k)
+                total_us += dt_us
+            u_step = [u_k for u_k, _ in steps_of(doc, steps, recorded_state=True)]
+        except Exception as e:  # reported per file, as under MicroPython
+            _error(path, e)
+            continue
         _report(path, doc, u, u_step, total_us)
 
 
@@ -128,23 +139,27 @@ async def main_async(paths, steps=None, parts=("free", "step")):
     import gc
 
     for path in paths:
-        doc = _load(path)
-        u, u_step, total_us = None, None, 0
-        if "free" in parts:
-            u = []
-            for u_k, dt_us in steps_of(doc, steps):
-                u.append(u_k)
-                total_us += dt_us
-                if len(u) % COLLECT_EVERY == 0:
-                    gc.collect()
-                    await asyncio.sleep(COLLECT_S)
-        if "step" in parts:
-            u_step = []
-            for u_k, _ in steps_of(doc, steps, recorded_state=True):
-                u_step.append(u_k)
-                if len(u_step) % COLLECT_EVERY == 0:
-                    gc.collect()
-                    await asyncio.sleep(COLLECT_S)
+        try:
+            doc = _load(path)
+            u, u_step, total_us = None, None, 0
+            if "free" in parts:
+                u = []
+                for u_k, dt_us in steps_of(doc, steps):
+                    u.append(u_k)
+                    total_us += dt_us
+                    if len(u) % COLLECT_EVERY == 0:
+                        gc.collect()
+                        await asyncio.sleep(COLLECT_S)
+            if "step" in parts:
+                u_step = []
+                for u_k, _ in steps_of(doc, steps, recorded_state=True):
+                    u_step.append(u_k)
+                    if len(u_step) % COLLECT_EVERY == 0:
+                        gc.collect()
+                        await asyncio.sleep(COLLECT_S)
+        except Exception as e:  # a task's exception would be lost unseen
+            _error(path, e)
+            continue
         _report(path, doc, u, u_step, total_us)
 
 

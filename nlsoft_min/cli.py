@@ -588,10 +588,11 @@ def cmd_golden(args) -> int:
             "float32_free_max_abs_du_rad", "passed")
     print(json.dumps({k: report[k] for k in keys if k in report}))
     if not report["passed"]:
+        why = f"; {report['errors'][0]}" if report["errors"] else ""  # the first, in a line
         sys.stderr.write(f"nlsoft-min: golden verify failed: worst |du| "
                          f"{report['max_abs_du_rad']} rad, float32 per step "
                          f"{report.get('float32_step_max_abs_du_rad')} rad, missing "
-                         f"{report['missing']}\n")
+                         f"{report['missing']}{why}\n")
         return 1
     return 0
 

@@ -164,9 +164,12 @@ def read(path) -> dict:
     if not isinstance(config, dict) or set(config) != set(CONFIG_KEYS):
         raise InputError(f"{path}: config must hold exactly {', '.join(CONFIG_KEYS)}")
     try:
-        ControllerConfig(**settings(config))
+        recorded = ControllerConfig(**settings(config))
     except (InputError, TypeError, ValueError) as e:
         raise InputError(f"{path}: config: {e}") from None
+    if recorded.Nc != 1:  # set_recorded_state needs it
+        raise InputError(f"{path}: config: Nc = {recorded.Nc}: a golden recording needs "
+                         "Nc = 1 (its warm start is not recorded)")
     model_from_dict(doc["weights"], f"{path}: weights")
     T = len(doc["sensors"]) if isinstance(doc["sensors"], list) else 0
     if T == 0:
@@ -319,7 +322,8 @@ def _micropython_mp(files, steps):
             for name, line in lines.items():
                 results.setdefault(name, {}).update(line)
     both = ("max_abs_du_rad", "step_max_abs_du_rad")  # a file missing a part is missing
-    return {name: r for name, r in results.items() if all(k in r for k in both)}
+    return {name: r for name, r in results.items()
+            if "error" in r or all(k in r for k in both)}
 
 
 def _results(stdout: str) -> dict:
@@ -372,6 +376,9 @@ def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: boo
             continue
         t0 = time.perf_counter()
         for name, res in run(files, steps).items():
+            if "error" in res:  # the replay raised: the episode is missing, and says why
+                episodes[name].setdefault("errors", {})[runtime] = res["error"]
+                continue
             episodes[name]["max_abs_du_rad"][runtime] = res["max_abs_du_rad"]
             episodes[name].setdefault("step_max_abs_du_rad", {})[runtime] = \
                 res["step_max_abs_du_rad"]
@@ -398,5 +405,7 @@ def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: boo
             if e["float32_free_max_abs_du_rad"] > FLOAT32_TOLERANCE_RAD)
         passed = passed and report["float32_step_max_abs_du_rad"] <= FLOAT32_TOLERANCE_RAD
     report["missing"] = [f"{n}/{r}" for n, r in missing]
+    report["errors"] = [f"{n}/{r}: {msg}" for n, e in episodes.items()
+                        for r, msg in e.get("errors", {}).items()]
     report["passed"] = passed
     return report

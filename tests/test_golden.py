@@ -203,6 +203,8 @@ def _broken(doc, case):
         doc["u_rad"][3][0] = True
     elif case == "integer beyond float":
         doc["u0_rad"][0] = 10**400
+    elif case == "two moves":
+        doc["config"]["Nc"] = 2
     return doc
 
 
@@ -220,6 +222,7 @@ def _broken(doc, case):
     ("text sensor", "'sensors' is not an array of numbers"),
     ("true command", "'u_rad' is not an array of numbers"),
     ("integer beyond float", "'u0_rad' is not an array of numbers"),
+    ("two moves", "b.json: config: Nc = 2: a golden recording needs Nc = 1"),  # a traceback once
 ])
 def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):
     path = tmp_path / "b.json"
@@ -242,3 +245,21 @@ def test_a_golden_file_nested_too_deeply_is_one_error_line(tmp_path):
     done = cli("golden", "verify", str(path), "--runtimes", "nlsoft_min", "--steps", "1")
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert f"{path}: not a golden file (JSON nested too deeply)" in done.stderr, done.stderr
+
+
+@ONE_AT_A_TIME  # one interpreter per core
+def test_a_replay_that_raises_under_micropython_says_why(tmp_path, docs):
+    """An exception in MicroPython's asyncio task used to vanish: the episode was only
+    "missing". Now it is named, with the error, and the other files are replayed."""
+    doc = json.loads(json.dumps(docs["fc_backprop.json"]))
+    doc["config"]["N"] = doc["config"]["N2"] = 3000  # its (N n, N n) Q: 324 MB under purenp
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps(doc))
+    report = golden.verify([big, FILES[0]], steps=1, runtimes=("micropython-mp",),
+                           float32=False)
+    assert not report["passed"] and report["missing"] == ["big.json/micropython-mp"]
+    assert len(report["errors"]) == 1, report["errors"]
+    assert report["errors"][0].startswith("big.json/micropython-mp: MemoryError: memory "
+                                          "allocation failed"), report["errors"]
+    assert report["episodes"][FILES[0].name]["max_abs_du_rad"]["micropython-mp"] <= \
+        golden.TOLERANCE_RAD
