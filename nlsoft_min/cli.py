@@ -242,17 +242,17 @@ def cmd_train_all(args) -> int:
         if name not in ARCHITECTURES:
             raise InputError(f"--models {name!r}: choose from {', '.join(ARCHITECTURES)}")
     check_mass("--max-load-g", args.max_load_g)
+    for name in names:  # every model's folds checked before the twin runs
+        try:
+            check_data(name, data.layout(args.repeats, args.data_seed), args.folds, cfg)
+        except InputError as e:
+            raise InputError(f"the data to collect ({name}): {e}") from None
     dataset = data.collect(args.repeats, args.data_seed, log=_log, max_load_g=args.max_load_g)
     provenance = {"data": {"source": "twin", "repeats": args.repeats, "seed": args.data_seed,
                            "max_load_g": args.max_load_g, "samples": len(dataset),
                            "command": f"nlsoft-min collect --repeats {args.repeats} "
                                       f"--seed {args.data_seed} "
                                       f"--max-load-g {args.max_load_g:g}"}}
-    for name in names:  # every model's data checked before the first is trained
-        try:
-            check_data(name, dataset, args.folds, cfg)
-        except InputError as e:
-            raise InputError(f"the collected data ({name}): {e}") from None
     reports = {}
     for name in names:
         seed = SHIPPED_SEEDS[name] if args.seed is None else args.seed

@@ -160,9 +160,7 @@ def collect(
     """
     p = replace(params) if params is not None else PlantParams()
     base_load_g = p.load_g
-    # The excitation and the loads draw from their own streams, independent of the noise.
-    U = excitation.sequence(repeats, (seed, EXCITATION_STREAM), p.u_min_rad, p.u_max_rad,
-                            p.u_start_rad, DT_S)
+    U = _excitation(repeats, seed, p)
     R, T, _ = U.shape  # (R, T, m)
     loads_g = excitation.load_schedule(R, T, (seed, LOAD_STREAM), max_load_g, DT_S)  # (R, T)
     # The limit is on what hangs at once; load_schedule has checked max_load_g alone.
@@ -186,6 +184,23 @@ def collect(
         sensors=sensors.reshape(R * T, W_SENSORS),
         position_mm=position_mm.reshape(R * T, N_AXES),
     )
+
+
+def _excitation(repeats: int, seed: int, p: PlantParams) -> np.ndarray:
+    """The commands (R, T, m) [rad] that ``collect`` applies."""
+    # The excitation and the loads draw from their own streams, independent of the noise.
+    return excitation.sequence(repeats, (seed, EXCITATION_STREAM), p.u_min_rad, p.u_max_rad,
+                               p.u_start_rad, DT_S)
+
+
+def layout(repeats: int, seed: int, params: PlantParams | None = None) -> Dataset:
+    """A Dataset laid out as ``collect(repeats, seed, params)`` will return it: the same
+    episodes, rows and times, zeros for the readings and the excitation's commands, for
+    checks of what the data must hold (training folds) before the simulation runs."""
+    U = _excitation(repeats, seed, params if params is not None else PlantParams())
+    R, T, _ = U.shape  # (R, T, m)
+    return Dataset(t_s=np.tile(np.arange(T) * DT_S, R), u_rad=U.reshape(R * T, M_SERVOS),
+                   sensors=np.zeros((R * T, W_SENSORS)), position_mm=np.zeros((R * T, N_AXES)))
 
 
 # ----------------------------------------------------------------------- files

@@ -287,9 +287,7 @@ def test_too_many_folds_are_refused_before_training(log_csv, tmp_path):
                            "--rollout-fresh-steps", 0, "--rollout-held-steps", 0,
                            "--out", tmp_path / "w.json"), "small.csv", "--folds 8", "10")
     every = run("train-all", "--repeats", 1, "--folds", 5000, "--out-dir", tmp_path)
-    last = every.stderr.strip().splitlines()[-1]  # after collect's progress lines, no training
-    assert every.returncode == 2 and "Traceback" not in every.stderr and "epoch" not in every.stderr
-    assert last.startswith("nlsoft-min: error: the collected data (fc): --folds 5000"), last
+    assert_clean_error(every, "the data to collect (fc): --folds 5000")  # before collecting
     assert sorted(p.name for p in tmp_path.iterdir()) == ["small.csv"]
 
 

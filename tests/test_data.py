@@ -342,6 +342,12 @@ def test_collect_time_alignment(collected):
     obs = SoftActuator(seed=3, batch=2).reset()
     np.testing.assert_array_equal(d.sensors[[0, 7200]], obs.sensors)
     np.testing.assert_array_equal(d.position_mm[[0, 7200]], obs.position_mm)
+    # data.layout, what train-all checks its folds on before it collects: the same rows
+    planned = data.layout(2, seed=3)
+    np.testing.assert_array_equal(planned.t_s, d.t_s)
+    np.testing.assert_array_equal(planned.u_rad, d.u_rad)
+    assert planned.sensors.shape == d.sensors.shape and not np.any(planned.sensors)
+    assert planned.position_mm.shape == d.position_mm.shape and not np.any(planned.position_mm)
 
 
 @pytest.mark.xdist_group("data_module_fixtures")  # computed once
