@@ -119,13 +119,59 @@ BAD_COUNTS = [  # horizons, iterations, barrier strength and stencil step that a
 ]
 
 
-@pytest.mark.parametrize("bad", BAD_WEIGHTS + BAD_COUNTS,
-                         ids=[repr(b) for b in BAD_WEIGHTS + BAD_COUNTS])
+BAD_LIMITS = [  # servo limits, barrier width and centre, sensor range (once unchecked:
+    # NaN commands, commands outside the limits, or step raising)
+    {"u_min_rad": (np.nan, 0.0)}, {"u_max_rad": (np.inf, 1.0)}, {"u_min_rad": ("a", "b")},
+    {"u_min_rad": ("-1", "-1")}, {"u_max_rad": (1.0,)}, {"r_rad": (-1.0, -1.0)},
+    {"r_rad": (0.0, 0.0)}, {"r_rad": (np.nan, 1.0)}, {"r_rad": "ab"}, {"r_rad": (1.0,)},
+    {"b_rad": ("x", "y")}, {"b_rad": (np.inf, 0.0)}, {"sensor_range": None},
+    {"sensor_range": (0.0, 1.0, 2.0)}, {"sensor_range": ("0", "1")},
+    {"sensor_range": (1.0, 0.0)}, {"sensor_range": (np.nan, 1.0)},
+]
+SETTINGS = BAD_WEIGHTS + BAD_COUNTS + BAD_LIMITS
+
+
+@pytest.mark.parametrize("bad", SETTINGS, ids=[repr(b) for b in SETTINGS])
 def test_bad_settings_are_refused_with_one_line(bad):
     (name, value), = bad.items()
     with pytest.raises(InputError) as e:
         ControllerConfig(**bad)
     assert str(e.value).startswith(f"{name} = {value!r}: need ") and "\n" not in str(e.value)
+
+
+def test_limits_that_cross_or_leave_the_barrier_no_room_are_refused():
+    with pytest.raises(InputError, match=r"^servo limits: need u_min_rad < u_max_rad, got "
+                                         r"\(1.0, 0.0\) and \(0.0, 1.0\)$"):
+        ControllerConfig(u_min_rad=(1.0, 0.0), u_max_rad=(0.0, 1.0))
+    with pytest.raises(InputError, match=r"^barrier b_rad \+/- r_rad / 2 = -10.0 \+/- 0.5: "
+                                         r"outside servo 0's limits -1.0 .. 1.0 rad$"):
+        ControllerConfig(u_min_rad=(-1.0, -1.0), u_max_rad=(1.0, 1.0), b_rad=(-10.0, 0.0),
+                         r_rad=(1.0, 1.0))
+    assert ControllerConfig(u_min_rad=np.array([-1, -1]), u_max_rad=[1, 1]).u_min_rad == \
+        (-1.0, -1.0)  # any sequence of numbers, kept as floats
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_barrier_wider_than_the_limits_keeps_float32_commands_inside(mode):
+    """With the barrier's poles beyond the servo limits, the limits bind; float32 rounds
+    -100 deg to 8.8e-9 rad below it, and the controller once sent exactly that."""
+    model = load_model("weights/fc.json", dtype=np.float32)
+    config = ControllerConfig(r_rad=(10.0, 10.0), mode=mode)
+    ctl = Controller(model, config)
+    ctl.reset([-5.0, -5.0], Y0)  # far below: projected onto the box
+    check_command(ctl.u_last.astype(float), config, "reset")
+    high = np.tile(Y0 + np.array([0.0, 0.0, 30.0]), (config.N, 1))  # drives it up to u_max
+    for k in range(40):
+        sensors = OBS0.sensors if k % 3 else np.full(W_SENSORS, np.nan)  # holds, too
+        check_command(ctl.step(sensors, high if k > 20 else np.tile(Y0, (config.N, 1))),
+                      config, f"step {k}")
+    with pytest.raises(InputError, match="too close together for the model's float precision"):
+        Controller(model, ControllerConfig(u_min_rad=(0.1, 0.1), u_max_rad=(0.1 + 1e-9,) * 2))
+
+
+def test_step_before_reset_is_refused():
+    with pytest.raises(InputError, match="before reset"):
+        Controller(GRU).step(OBS0.sensors, np.tile(Y0, (ControllerConfig().N, 1)))
 
 
 def test_whole_numbers_of_any_type_become_ints():

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_controller import BAD_COUNTS
+from test_controller import BAD_COUNTS, BAD_LIMITS
 
 from nlsoft_min import mpvm
 from nlsoft_min.controller import Controller, ControllerConfig
@@ -219,6 +219,48 @@ print(json.dumps(said))
             expected.append(str(e))
     assert out == expected and expected[:2] == ["ok", "ok"] and expected[-3] == "ok"
     assert "ok" not in expected[2:-3] + expected[-2:]
+
+
+def _json_safe(settings) -> bool:
+    try:
+        json.dumps(settings, allow_nan=False)
+        return True
+    except ValueError:  # NaN or inf: MicroPython's json cannot read them
+        return False
+
+
+CONFIG_LIMITS = [b for b in BAD_LIMITS if _json_safe(b)] + [
+    {"u_min_rad": [1.0, 0.0], "u_max_rad": [0.0, 1.0]},  # crossed
+    {"u_min_rad": [-1.0, -1.0], "u_max_rad": [1.0, 1.0], "b_rad": [-10.0, 0.0],
+     "r_rad": [1.0, 1.0]},  # a barrier beside the limits
+    {"u_min_rad": [-1.0, -1.0], "u_max_rad": [1.0, 1.0], "r_rad": [10.0, 10.0]},  # ok
+]
+
+
+def test_limits_and_ranges_are_checked_the_same_way_under_micropython():
+    out = run_mp(f"""
+import json
+from nlsoft.controller import ControllerConfig
+from nlsoft.errors import InputError
+said = []
+for settings in json.loads({json.dumps(json.dumps(CONFIG_LIMITS))}):
+    try:
+        c = ControllerConfig(**settings)
+        said.append([c.u_min_rad, c.u_max_rad, c.r_rad, c.b_rad, c.sensor_range])
+    except InputError as e:
+        said.append(str(e))
+print(json.dumps(said))
+""")
+    expected = []
+    for settings in json.loads(json.dumps(CONFIG_LIMITS)):
+        try:
+            c = ControllerConfig(**settings)
+            expected.append([list(v) for v in (c.u_min_rad, c.u_max_rad, c.r_rad, c.b_rad,
+                                               c.sensor_range)])
+        except InputError as e:
+            expected.append(str(e))
+    assert len(expected) == 15 and all(isinstance(e, str) for e in expected[:-1])
+    assert out == expected, [(a, b) for a, b in zip(out, expected) if a != b]
 
 
 def test_counts_and_steps_are_checked_the_same_way_under_micropython():

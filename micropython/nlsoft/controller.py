@@ -72,8 +72,8 @@ class ControllerConfig:
     mode: str = "chain"  # derivative mode, one of derivatives.MODES; the paper's
     # "stencil" is there too, but tracks worse on the twin (docs/results.md)
     iterations: int = 1  # Newton iterations per control step (1 on the rig)
-    u_min_rad: tuple = (math.radians(-100.0), math.radians(-100.0))  # MP: no dataclasses
-    u_max_rad: tuple = (math.radians(50.0), math.radians(50.0))  # MP: no dataclasses
+    u_min_rad: tuple = (math.radians(-100.0), math.radians(-100.0))
+    u_max_rad: tuple = (math.radians(50.0), math.radians(50.0))
     sensor_range: tuple = (-0.05, 1.05)  # accepted normalised sensor values
 
     def __init__(self, **settings):  # MP: MicroPython has no dataclasses
@@ -107,10 +107,14 @@ class ControllerConfig:
             raise InputError(f"derivative mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if self.iterations < 1:
             raise InputError(f"iterations = {self.iterations}: need at least 1")
-        lo = np.array(self.u_min_rad, dtype=FLOAT)  # MP: ulab's dtype codes
-        hi = np.array(self.u_max_rad, dtype=FLOAT)  # MP: ulab's dtype codes
-        if lo.shape != (M_INPUTS,) or hi.shape != (M_INPUTS,) or np.any(lo >= hi):
-            raise InputError(f"servo limits must be {M_INPUTS} pairs with u_min < u_max")
+        for name in ("u_min_rad", "u_max_rad", "r_rad", "b_rad"):  # None: from the limits
+            value = getattr(self, name)
+            if value is not None and _numbers(value, M_INPUTS) is None:
+                raise InputError(f"{name} = {value!r}: need {M_INPUTS} finite numbers")
+            setattr(self, name, value if value is None else _numbers(value, M_INPUTS))
+        lo, hi = self.u_min_rad, self.u_max_rad
+        if any(lo[i] >= hi[i] for i in range(M_INPUTS)):
+            raise InputError(f"servo limits: need u_min_rad < u_max_rad, got {lo!r} and {hi!r}")
         for name, value, size in (("Q", self.Q, N_OUTPUTS), ("Lam", self.Lam, M_INPUTS)):
             if not _is_weight_matrix(value, size):
                 shown = " ".join(repr(value).split())  # one line, arrays too
@@ -118,9 +122,21 @@ class ControllerConfig:
                                  f"[0, {MAX_WEIGHT:g}], or a symmetric positive "
                                  f"semidefinite ({size}, {size}) matrix of such entries")
         if self.r_rad is None:
-            self.r_rad = tuple(hi - lo)
+            self.r_rad = tuple(hi[i] - lo[i] for i in range(M_INPUTS))
         if self.b_rad is None:
-            self.b_rad = tuple(0.5 * (hi + lo))
+            self.b_rad = tuple(0.5 * (hi[i] + lo[i]) for i in range(M_INPUTS))
+        r, b = self.r_rad, self.b_rad
+        if any(w <= 0.0 for w in r):
+            raise InputError(f"r_rad = {r!r}: need {M_INPUTS} finite numbers > 0")
+        for i in range(M_INPUTS):  # the commands live where the barrier meets the limits
+            if max(b[i] - 0.5 * r[i], lo[i]) >= min(b[i] + 0.5 * r[i], hi[i]):
+                raise InputError(f"barrier b_rad +/- r_rad / 2 = {b[i]!r} +/- {0.5 * r[i]!r}: "
+                                 f"outside servo {i}'s limits {lo[i]!r} .. {hi[i]!r} rad")
+        sensors = _numbers(self.sensor_range, 2)
+        if sensors is None or not sensors[0] < sensors[1]:
+            raise InputError(f"sensor_range = {self.sensor_range!r}: need two finite numbers, "
+                             "low < high")
+        self.sensor_range = sensors
 
     def matrix(self, value, size):
         arr = np.array(value, dtype=FLOAT)  # MP: ulab's dtype codes
@@ -144,10 +160,23 @@ class Controller:
         lim_hi = np.concatenate((np.array(c.u_max_rad, dtype=dt),) * c.Nc)
         self.lo = np.maximum(self.terms.lo + inner, lim_lo)  # (C,)
         self.hi = np.minimum(self.terms.hi - inner, lim_hi)  # (C,)
+        # Where a servo limit binds (a barrier wider than the limits), the same share stays
+        # clear of it: in float32 the limit itself rounds outwards by up to 6e-8 of it.
+        clear = POLE_MARGIN * (lim_hi - lim_lo)  # (C,)
+        for i in range(self.lo.shape[0]):
+            if self.lo[i] <= lim_lo[i]:
+                self.lo[i] = lim_lo[i] + clear[i]
+            if self.hi[i] >= lim_hi[i]:
+                self.hi[i] = lim_hi[i] - clear[i]
+            u_min, u_max = c.u_min_rad[i % M_INPUTS], c.u_max_rad[i % M_INPUTS]
+            if not u_min <= float(self.lo[i]) < float(self.hi[i]) <= u_max:
+                raise InputError(f"servo limits {u_min!r} .. {u_max!r} rad: too close together "
+                                 "for the model's float precision")
         # The reference must lie where the model was trained: its output range.
         self.ref_lo = np.concatenate((model.y_offset - model.y_scale,) * c.N)  # (N*n,)
         self.ref_hi = np.concatenate((model.y_offset + model.y_scale,) * c.N)
         self.S_list = control_selections(model, c.N, c.Nc)  # dx_j/dU through tau, constant
+        self.U = None  # the state starts at reset
         self.fault = None
         self.fault_counts = {name: 0 for name in FAULTS}
 
@@ -174,6 +203,8 @@ class Controller:
         """u_k (m,) [rad] from the sensors l_k (w,) and the references y_ref (N, n) [mm]
         for samples k+1 .. k+N."""
         c = self.config
+        if self.U is None:
+            raise InputError("Controller.step before reset: call reset(u0_rad, y0_mm) first")
         self.fault = None
         l, ref = _as_array(sensors, self.model.dtype), _as_array(reference, self.model.dtype)
         lo_s, hi_s = c.sensor_range
@@ -291,6 +322,17 @@ def _number(value):
         return float(value)
     except (TypeError, ValueError, OverflowError):
         return None
+
+
+def _numbers(value, size):
+    """``value`` as a tuple of ``size`` finite floats, or None (text, NaN, another length)."""
+    items = _sequence(value)
+    if items is None or len(items) != size:
+        return None
+    out = tuple(_number(v) for v in items)
+    if any(v is None or not math.isfinite(v) for v in out):
+        return None
+    return out
 
 
 def _positive_semidefinite(W) -> bool:
