@@ -22,7 +22,13 @@ from nlsoft_min import data, deploy, experiments, footprint, golden, mpvm
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
-from nlsoft_min.files import WEIGHTS_DIR, atomic_open, check_folder, shipped_weights
+from nlsoft_min.files import (
+    WEIGHTS_DIR,
+    atomic_open,
+    check_folder,
+    check_writable,
+    shipped_weights,
+)
 from nlsoft_min.model import (
     ARCHITECTURES,
     FLASH_LIMIT_BYTES,
@@ -80,12 +86,8 @@ def _write_json(path: str | None, doc) -> None:
 
 
 def _check_writable(option: str, path: str) -> None:
-    """InputError unless ``path`` names a file that can be written: not a folder, in one."""
-    target = Path(path)
-    if target.is_dir():
-        raise InputError(f"{option} {path}: is a folder, expected a file name")
-    if not target.resolve().parent.is_dir():
-        raise InputError(f"{option} {path}: folder {target.resolve().parent} does not exist")
+    """InputError unless ``path`` names a file that can be written (files.check_writable)."""
+    check_writable(f"{option} {path}", path)
 
 
 def _check_out(option: str, path: str, suffixes) -> None:

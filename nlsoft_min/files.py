@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import tempfile
 from pathlib import Path
 
 from nlsoft_min.errors import InputError
@@ -32,6 +33,8 @@ def atomic_open(path: str | os.PathLike, binary: bool = False):
     path = Path(path)
     if not path.parent.is_dir():
         raise InputError(f"{path}: folder '{path.parent}' does not exist")
+    if path.exists() and not path.is_file():
+        raise InputError(f"{path}: not a regular file (a device or a pipe?), not replaced")
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         with open(tmp, "xb" if binary else "x", encoding=None if binary else "utf-8") as f:
@@ -47,10 +50,38 @@ def atomic_open(path: str | os.PathLike, binary: bool = False):
 
 def check_folder(name, folder) -> Path:
     """folder as a Path, or InputError naming it (``name``: the option or the path itself)
-    when it is missing or is a file."""
+    when it is missing, is a file, or takes no new file."""
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise InputError(f"{name}: not a folder")
     if not folder.is_dir():
         raise InputError(f"{name}: folder does not exist")
+    _probe(name, folder)
     return folder
+
+
+def check_writable(name, path) -> None:
+    """InputError naming ``name`` unless ``atomic_open`` can write ``path``: not a folder,
+    nor a device or pipe (which it would replace), in a folder that takes a new file.
+    Checked before any work, so that a command never fails at its last write."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{name}: is a folder, expected a file name")
+    if path.exists() and not path.is_file():
+        raise InputError(f"{name}: not a regular file (a device or a pipe?); "
+                         "give a file name")
+    folder = path.resolve().parent
+    if not folder.is_dir():
+        raise InputError(f"{name}: folder {folder} does not exist")
+    _probe(name, folder)
+
+
+def _probe(name, folder: Path) -> None:
+    """InputError unless a file can be made in ``folder`` (made and removed at once): a
+    folder that exists may still refuse it (read-only, /proc)."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".nlsoft-min-probe.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise InputError(f"{name}: cannot write in {folder} ({e.strerror or e})") from None

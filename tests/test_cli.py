@@ -1,6 +1,8 @@
 """The command line, end to end in a subprocess: outputs, and bad input handled cleanly."""
 
 import json
+import os
+import stat
 import subprocess
 import sys
 
@@ -10,6 +12,7 @@ from helpers import assert_clean_error
 
 from nlsoft_min import cli, data
 from nlsoft_min.errors import InputError
+from nlsoft_min.files import atomic_open
 
 
 def run(*args, cwd=None):
@@ -172,6 +175,28 @@ def test_a_report_path_in_a_missing_folder_is_refused_before_any_work(log_csv, t
     assert_clean_error(run("hil", "--simulate-device", "--csv", tmp_path / "nodir" / "r.csv"),
                        "--csv", "nodir")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json"]
+
+
+def test_outputs_where_no_file_can_be_made_are_refused_before_any_work(log_csv, tmp_path):
+    """/proc exists but takes no new file: the report was refused only at its write, after
+    train had replaced the weights (a review found it); a pipe or a device given as the
+    report was replaced by a regular file."""
+    weights = tmp_path / "mine.json"
+    weights.write_text("my weights")
+    assert_clean_error(run("train", "--model", "fc", "--data", log_csv, "--folds", 2,
+                           "--out", weights, "--json", "/proc/r.json"),
+                       "--json /proc/r.json: cannot write in /proc")
+    assert weights.read_text() == "my weights"
+    assert_clean_error(run("demo", "--out", "/proc"), "--out /proc: cannot write in /proc")
+    pipe = tmp_path / "pipe"
+    os.mkfifo(pipe)
+    assert_clean_error(run("evaluate", "--weights", "fc", "--data", log_csv, "--json", pipe),
+                       f"--json {pipe}: not a regular file")
+    assert stat.S_ISFIFO(pipe.stat().st_mode)
+    with pytest.raises(InputError, match="not a regular file"), atomic_open(pipe) as f:
+        f.write("{}")
+    assert stat.S_ISFIFO(pipe.stat().st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json", "pipe"]
 
 
 def test_an_output_folder_that_is_a_file_is_refused(tmp_path):
