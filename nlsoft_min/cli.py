@@ -101,6 +101,19 @@ def _positive(name, value):
         raise InputError(f"{name} {value}: must be at least 1")
 
 
+# Most repeats of the excitation a command simulates (the shipped data set has 40): each
+# is 60 s of the twin and about 2 MB of memory (collect --repeats 10 peaked 15 MB above
+# --repeats 1), before training makes its windows; 1e9 repeats grew memory for good.
+MAX_REPEATS = 1000
+
+
+def _repeats(value):
+    _positive("--repeats", value)
+    if value > MAX_REPEATS:
+        raise InputError(f"--repeats {value}: at most {MAX_REPEATS} (each is 60 s of the "
+                         "twin, about 2 MB of data)")
+
+
 OUTPUT_FILES = ("json", "csv", "plot", "markdown")  # file options whose folder must exist
 # Longest prediction horizon the host commands take: 8.3 s at 120 Hz, already far past
 # the twin's response (N = 12 sees 90 % of it); the cost's (N n, N n) weight matrix is
@@ -177,7 +190,7 @@ def _scored_seconds(seconds) -> None:
 
 # ------------------------------------------------------------------------ commands
 def cmd_collect(args) -> int:
-    _positive("--repeats", args.repeats)
+    _repeats(args.repeats)
     _check_out("--out", args.out, (".csv", ".npz"))
     t0 = time.time()
     check_mass("--max-load-g", args.max_load_g)
@@ -238,7 +251,7 @@ def cmd_train(args) -> int:
 def cmd_train_all(args) -> int:
     out_dir = check_folder(f"--out-dir {args.out_dir}", args.out_dir)
     cfg = _train_config(args)
-    _positive("--repeats", args.repeats)
+    _repeats(args.repeats)
     names = args.models or list(ARCHITECTURES)
     for name in names:
         if name not in ARCHITECTURES:
@@ -329,7 +342,7 @@ def cmd_evaluate(args) -> int:
         dataset = data.load(args.data)
         title = f"{args.data}: {len(dataset)} samples"
     else:
-        _positive("--repeats", args.repeats)
+        _repeats(args.repeats)
         dataset = data.collect(args.repeats, args.seed, log=_log)
         title = f"fresh twin data: {args.repeats} repeats, seed {args.seed}"
     results = _evaluate_models(args.weights, dataset, args.data or "the fresh twin data")
@@ -341,7 +354,7 @@ def cmd_evaluate(args) -> int:
 def cmd_track(args) -> int:
     _positive("--runs", args.runs)
     _scored_seconds(args.seconds)
-    model = _load_weights(args.weights)
+    model = _controller_weights(args.weights)
     params = plant_params(args.plant)
     config = _config(args)
     result = track(model, args.path, args.runs, args.seed, params, config, args.seconds,
@@ -358,7 +371,7 @@ def cmd_bench(args) -> int:
     _positive("--steps", args.steps)
     _horizon(args.horizon)
     paths = args.weights or [shipped_weights(name) for name in ARCHITECTURES]
-    models = [_load_weights(p) for p in paths]  # validate every file first
+    models = [_controller_weights(p) for p in paths]  # validate every file first
     rows = [bench(m, args.horizon, args.steps, args.seed, log=_log) for m in models]
     print(f"median times [ms] on this host, N = {args.horizon}, {args.steps} calls each")
     print(f"{'model':6}{'predict':>9}{'d1 sten':>9}{'d1 bp':>8}{'d1+d2':>8}{'shared':>8}  "
@@ -376,6 +389,16 @@ def _load_weights(value):
     """The model in weights file ``value``, or the shipped one named fc, gru or lstm
     (deploy.weights_file, as hil and deploy take them)."""
     return load_model(deploy.weights_file(str(value)))
+
+
+def _controller_weights(value):
+    """``_load_weights`` for a command that closes the loop: InputError naming the file
+    if the controller cannot run its model."""
+    model = _load_weights(value)
+    if model.carry_state:
+        raise InputError(f"{deploy.weights_file(str(value))}: a carry_state model; the "
+                         "controller does not support those yet")
+    return model
 
 
 def _shipped(name) -> Path:
@@ -470,7 +493,7 @@ def cmd_table(args) -> int:
 def cmd_robust(args) -> int:
     _positive("--runs", args.runs)
     _scored_seconds(args.seconds)
-    model = _load_weights(args.weights)
+    model = _controller_weights(args.weights)
     doc = experiments.robustness(model, args.path, args.runs, args.seed, _config(args),
                                  args.seconds, log=_log)
     n = doc["nominal"]
@@ -483,7 +506,7 @@ def cmd_robust(args) -> int:
 
 
 def cmd_disturb(args) -> int:
-    model = _load_weights(args.weights)
+    model = _controller_weights(args.weights)
     config = _config(args, experiments.DISTURB_Q, experiments.DISTURB_LAM)
     doc = experiments.disturb(model, args.seed, config, args.load_g)
     if args.plot:
@@ -874,6 +897,10 @@ def main(argv=None) -> int:
             return args.func(args)
     except InputError as e:
         sys.stderr.write(f"nlsoft-min: error: {e}\n")
+        return 2
+    except MemoryError as e:  # an input that asks for more than the machine has
+        sys.stderr.write(f"nlsoft-min: error: out of memory: the input asks for more than "
+                         f"this machine has ({' '.join(str(e).split()) or 'MemoryError'})\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("nlsoft-min: interrupted\n")

@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import csv
 import itertools
+import lzma
 import math
 import os
 import warnings
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -251,6 +253,8 @@ def load(path: str | os.PathLike) -> Dataset:
         table = _load_csv(path) if suffix == ".csv" else _load_npz(path)  # (T, 17)
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from e
+    except csv.Error as e:  # a field beyond csv's limit, a NUL byte
+        raise InputError(f"{path}: not a readable CSV file ({e})") from None
     if table.shape[0] < 2:
         raise InputError(f"{path}: only {table.shape[0]} data row; at least 2 are needed")
     huge = np.argwhere(np.abs(table) > FLOAT32_MAX)  # the trained weights would be too
@@ -368,11 +372,18 @@ def _load_npz(path: Path) -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {name: z[name] for name in z.files}
-    except (ValueError, EOFError, zipfile.BadZipFile) as e:  # not a zip / pickled objects
+    # not a zip, pickled objects, corrupt compressed data, an unknown compression
+    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error, lzma.LZMAError,
+            NotImplementedError) as e:
         raise InputError(
             f"{path}: not a valid .npz file (expected numeric arrays t, u, l, y "
             "as written by numpy.savez)"
         ) from e
+    except MemoryError:  # a header that claims a vast shape
+        raise InputError(f"{path}: an array larger than this machine's memory") from None
+    for name, a in arrays.items():
+        if not isinstance(a, np.ndarray):  # a member that is no .npy file comes as bytes
+            raise InputError(f"{path}: member '{name}' is not a numpy array (.npy)")
     expected_names = ", ".join(NPZ_ARRAYS)
     missing = [n for n in NPZ_ARRAYS if n not in arrays]
     if missing:

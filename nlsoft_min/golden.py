@@ -43,6 +43,7 @@ from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import LOAD_G, run_path
 from nlsoft_min.files import MICROPYTHON_DIR, ROOT, atomic_open, check_folder
 from nlsoft_min.model import (
+    FLOAT32_MAX,
     M_INPUTS,
     N_OUTPUTS,
     W_SENSORS,
@@ -170,7 +171,9 @@ def read(path) -> dict:
     if recorded.Nc != 1:  # set_recorded_state needs it
         raise InputError(f"{path}: config: Nc = {recorded.Nc}: a golden recording needs "
                          "Nc = 1 (its warm start is not recorded)")
-    model_from_dict(doc["weights"], f"{path}: weights")
+    if model_from_dict(doc["weights"], f"{path}: weights").carry_state:
+        raise InputError(f"{path}: weights: a carry_state model; the controller does not "
+                         "support those yet")
     T = len(doc["sensors"]) if isinstance(doc["sensors"], list) else 0
     if T == 0:
         raise InputError(f"{path}: 'sensors' must be a list of the recorded steps")
@@ -189,6 +192,11 @@ def read(path) -> dict:
             row = int(np.flatnonzero(~np.all(np.isfinite(a.reshape(len(a), -1)), axis=1))[0])
             raise InputError(f"{path}: '{key}' holds a value that is not a finite number "
                              f"(NaN, or beyond float64) in row {row}")
+        if np.any(np.abs(a) > FLOAT32_MAX):  # verify replays it in float32 too
+            row = int(np.flatnonzero(np.any(np.abs(a.reshape(len(a), -1)) > FLOAT32_MAX,
+                                            axis=1))[0])
+            raise InputError(f"{path}: '{key}' holds a value beyond float32's range "
+                             f"(+/-3.4e38) in row {row}")
     if doc.get("steps", T) != T:
         raise InputError(f"{path}: {T} recorded steps, but 'steps' says {doc['steps']}")
     return doc

@@ -224,13 +224,17 @@ def from_csv(path, neutral_mm, seconds=None) -> Path:
     """
     name = FilePath(path).name
     y_0 = _neutral(neutral_mm)
+    if FilePath(path).exists() and not FilePath(path).is_file():  # a pipe would never end
+        raise InputError(f"{path}: not a regular file")
     try:
-        with open(path, newline="") as f:
+        with open(path, encoding="utf-8-sig", newline="") as f:  # utf-8-sig: Excel's BOM
             rows = list(csv.reader(f))
     except OSError as e:
         raise InputError(f"{path}: cannot read path file ({e.strerror})") from None
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a CSV text file") from None
+    except csv.Error as e:  # a field beyond csv's limit, a NUL byte
+        raise InputError(f"{path}: not a readable CSV file ({e})") from None
     rows = [r for r in rows if any(c.strip() for c in r)]  # blank lines carry nothing
     if not rows:
         raise InputError(f"{path}: empty file, expected a header t,y0,y1,y2 and rows")
@@ -238,6 +242,8 @@ def from_csv(path, neutral_mm, seconds=None) -> Path:
     for col in _CSV_COLUMNS:
         if col not in header:
             raise InputError(f"{path}: column '{col}' is missing (header: {','.join(header)})")
+        if header.count(col) > 1:
+            raise InputError(f"{path}: column '{col}' appears more than once")
     cols = [header.index(c) for c in _CSV_COLUMNS]
     if len(rows) == 1:
         raise InputError(f"{path}: no data rows after the header")

@@ -100,7 +100,7 @@ def test_bad_csv_is_reported_and_nothing_is_overwritten(case, log_csv, tmp_path)
     assert out.read_text() == "precious"
 
 
-@pytest.mark.parametrize("case", ["truncated", "edited", "other format"])
+@pytest.mark.parametrize("case", ["truncated", "edited", "other format", "vast n_d"])
 def test_bad_weights_are_reported(case, tmp_path):
     from nlsoft_min.model import RecursiveModel, save_model
 
@@ -115,6 +115,11 @@ def test_bad_weights_are_reported(case, tmp_path):
         doc["layers"][0]["params"]["weight"] = doc["layers"][0]["params"]["weight"][:-1]
         path.write_text(json.dumps(doc))
         fragment = "shape"
+    elif case == "vast n_d":  # once built before its layers were read: killed for memory
+        doc = json.loads(text)
+        doc["n_d"], doc["p"] = 10**8, 2 * 10**8 + 3 * doc["d_d"] + 11
+        path.write_text(json.dumps(doc))
+        fragment = "n_d and d_d must be in 1 .. 1000, got 100000000"
     else:
         path.write_text(json.dumps({"class_name": "Sequential", "config": {}}))
         fragment = "not an nlsoft-min weights file"
@@ -126,6 +131,9 @@ def test_bad_weights_are_reported(case, tmp_path):
 
 def test_bad_values_and_arguments(tmp_path):
     assert_clean_error(run("collect", "--repeats", 0, "--out", tmp_path / "a.csv"), "--repeats")
+    for args in (("collect", "--out", tmp_path / "a.csv"), ("evaluate", "--weights", "fc"),
+                 ("train-all", "--out-dir", tmp_path)):  # 1e9 once grew memory for good
+        assert_clean_error(run(*args, "--repeats", 10**9), f"--repeats {10**9}: at most 1000")
     assert_clean_error(run("collect", "--out", tmp_path / "a.txt"), "a.txt")
     assert_clean_error(run("collect", "--repeats", "many", "--out", tmp_path / "a.csv"),
                        "many")
@@ -424,3 +432,13 @@ def test_the_shipped_weights_go_by_name_as_for_hil_and_deploy(tmp_path):
     assert by_name.returncode == 0, by_name.stderr
     by_file = run("track", "--weights", "weights/fc.json", "--seconds", 1.5, "--json", "-")
     assert json.loads(out.read_text())["rmse_mm"] == json.loads(by_file.stdout)["rmse_mm"]
+
+
+def test_a_carry_state_model_is_refused_naming_its_file(tmp_path):
+    from nlsoft_min.model import RecursiveModel, save_model
+
+    path = tmp_path / "carry.json"
+    save_model(RecursiveModel("gru", carry_state=True), path)
+    for command in ("track", "robust", "disturb", "bench"):
+        assert_clean_error(run(command, "--weights", path),
+                           f"{path}: a carry_state model; the controller does not support")

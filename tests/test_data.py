@@ -1,5 +1,8 @@
 """Logs (data.py): file round trips, load validation, episodes, windowing, collection."""
 
+import io
+import zipfile
+
 import numpy as np
 import pytest
 
@@ -124,6 +127,8 @@ CSV_CASES = {
     "negative sensor": (replace_cell(csv_text(), 4, "l0", "-0.5"), ["line 4", "'l0'"]),
     "sensor after a blank line": (blank_line_after(replace_cell(csv_text(), 4, "l0", "7"), 2),
                                   ["line 5", "'l0'"]),
+    "field beyond csv's limit": (replace_cell(csv_text(), 3, "u1", "1" * 200_000),  # traceback
+                                 ["not a readable CSV file", "field larger than field limit"]),
 }
 
 
@@ -201,6 +206,29 @@ def test_npz_errors_name_file_and_place(tmp_path, case):
     path = tmp_path / "bad_input.npz"
     np.savez(path, **arrays)
     assert_load_fails_naming(path, expected)
+
+
+def test_npz_files_broken_inside_are_one_line(tmp_path):
+    """Each once raised a traceback: a member that is not .npy (numpy hands it over as
+    bytes), corrupt compressed data, and a header that claims 8e12 elements."""
+    raw = tmp_path / "raw.npz"
+    with zipfile.ZipFile(raw, "w") as z:
+        z.writestr("t", b"not an array")
+    assert_load_fails_naming(raw, ["member 't' is not a numpy array"])
+    corrupt = tmp_path / "corrupt.npz"
+    np.savez_compressed(corrupt, **npz_arrays(T=2000))
+    blob = bytearray(corrupt.read_bytes())
+    blob[len(blob) // 3:len(blob) // 3 + 64] = bytes(64)  # inside the compressed 'l'
+    corrupt.write_bytes(bytes(blob))
+    assert_load_fails_naming(corrupt, ["not a valid .npz file"])
+    vast = tmp_path / "vast.npz"
+    header = np.lib.format.header_data_from_array_1_0(np.zeros(1))
+    header["shape"] = (10**12,)
+    member = io.BytesIO()
+    np.lib.format.write_array_header_1_0(member, header)
+    with zipfile.ZipFile(vast, "w") as z:
+        z.writestr("t.npy", member.getvalue() + bytes(8))
+    assert_load_fails_naming(vast, ["an array larger than this machine's memory"])
 
 
 def test_npz_not_a_zip(tmp_path):

@@ -205,6 +205,12 @@ def _broken(doc, case):
         doc["u0_rad"][0] = 10**400
     elif case == "two moves":
         doc["config"]["Nc"] = 2
+    elif case == "beyond float32":
+        doc["u0_rad"][1] = 1e300
+    elif case == "carry_state weights":
+        doc["weights"]["carry_state"] = True
+    elif case == "horizon beyond memory":
+        doc["config"]["N"] = doc["config"]["N2"] = 10**6  # its (N n, N n) Q: 65 TiB
     return doc
 
 
@@ -223,6 +229,11 @@ def _broken(doc, case):
     ("true command", "'u_rad' is not an array of numbers"),
     ("integer beyond float", "'u0_rad' is not an array of numbers"),
     ("two moves", "b.json: config: Nc = 2: a golden recording needs Nc = 1"),  # a traceback once
+    ("beyond float32", "b.json: 'u0_rad' holds a value beyond float32's range (+/-3.4e38) in "
+                       "row 1"),  # once 8 lines of numpy warnings, not naming the file
+    ("carry_state weights", "b.json: weights: a carry_state model"),  # once without the file
+    ("horizon beyond memory", "error: out of memory: the input asks for more than this "
+                              "machine has"),  # once a traceback
 ])
 def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):
     path = tmp_path / "b.json"

@@ -1,5 +1,7 @@
 """Reference paths (trajectories.py): equations, ramp, window, reachability, CSV, make()."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -224,6 +226,8 @@ def test_from_csv_resamples_off_grid_times(tmp_path):
     ("t,y0,y1,y2\n0,1,2,3\n0.1,1,2\n", "row 3, column 'y2': '' is not a number"),
     ("t,y0,y1,y2\n0,nan,2,3\n", "not a finite number"),
     ("t,y0,y1,y2\n0,0,0,0\n0.1,0,0,0\n0.1,0,0,0\n", "t is not increasing at row 4"),
+    ("t,y0,y1,y2,y0\n0,0,0,0,5\n", "column 'y0' appears more than once"),  # was taken
+    ("t,y0,y1,y2\n0,0,0," + "1" * 200_000 + "\n", "not a readable CSV file"),  # a traceback
 ])
 def test_from_csv_input_errors(tmp_path, text, problem):
     f = _write(tmp_path, text, "bad_path.csv")
@@ -231,6 +235,16 @@ def test_from_csv_input_errors(tmp_path, text, problem):
         tr.from_csv(f, NEUTRAL)
     msg = str(e.value)
     assert "bad_path.csv" in msg and problem in msg and "\n" not in msg, msg
+
+
+def test_from_csv_takes_excels_byte_order_mark_and_refuses_a_pipe(tmp_path):
+    f = tmp_path / "excel.csv"
+    f.write_bytes("\ufefft,y0,y1,y2\n0,0,0,0\n1,1,2,3\n".encode())
+    assert tr.from_csv(f, NEUTRAL).positions_mm.shape == (121, 3)
+    pipe = tmp_path / "pipe.csv"
+    os.mkfifo(pipe)  # reading it would wait for a writer for ever
+    with pytest.raises(InputError, match="pipe.csv: not a regular file"):
+        tr.from_csv(pipe, NEUTRAL)
 
 
 def test_from_csv_missing_file(tmp_path):

@@ -17,6 +17,10 @@ M_INPUTS, N_OUTPUTS, W_SENSORS = 2, 3, 11  # m, n, w of the paper
 FORMAT = "nlsoft-min-weights"
 FORMAT_VERSION = 1
 FLASH_LIMIT_BYTES = 2300  # the design limit: the paper's largest model is 2.22 kB
+# Largest n_d and d_d a weights file may ask for (the architectures here use 1 to 3): the
+# model is built before its layers are read, and n_d = 1e8 asked for more memory than
+# any machine has.
+MAX_DELAYS = 1000
 # The board stores and computes every number of a weights file in float32: beyond its
 # largest value a number is inf there, and a scale below its smallest normal one
 # divides by (almost) zero; in float64 such files gave inf and NaN predictions.
@@ -214,8 +218,8 @@ def model_from_dict(doc, path, dtype=FLOAT) -> RecursiveModel:
         if _need(doc, key, int, path) != value:
             raise InputError(f"{path}: '{key}' is {doc[key]}, this nlsoft-min needs {value}")
     n_d, d_d = _need(doc, "n_d", int, path), _need(doc, "d_d", int, path)
-    if n_d < 1 or d_d < 1:
-        raise InputError(f"{path}: n_d and d_d must be >= 1, got {n_d}, {d_d}")
+    if not (1 <= n_d <= MAX_DELAYS and 1 <= d_d <= MAX_DELAYS):
+        raise InputError(f"{path}: n_d and d_d must be in 1 .. {MAX_DELAYS}, got {n_d}, {d_d}")
     p = _need(doc, "p", int, path)
     if p != input_size(n_d, d_d):
         raise InputError(f"{path}: p = {p} but n_d*m + d_d*n + w = {input_size(n_d, d_d)}")
