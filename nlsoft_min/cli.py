@@ -132,11 +132,12 @@ def _file_options(args):
                 continue
             if name == "path" and not str(v).lower().endswith(".csv"):
                 continue  # a path's name (eight, ...), not a file (trajectories.make)
-            named.append((f"--{name}", deploy.weights_path(str(v)) if name == "weights"
+            option = "one of the golden files given" if name == "files" else f"--{name}"
+            named.append((option, deploy.weights_path(str(v)) if name == "weights"
                           else Path(v)))
     func = getattr(args, "func", None)
-    if func is cmd_train_all:  # the weights it writes
-        for model in args.models or ARCHITECTURES:
+    if func is cmd_train_all:  # the weights it writes (a model named twice: cmd_train_all)
+        for model in dict.fromkeys(args.models or ARCHITECTURES):
             named.append(("--out-dir", Path(args.out_dir) / f"{model}.json"))
     reads = {cmd_table: ARCHITECTURES, cmd_footprint: ARCHITECTURES,  # shipped, by name
              cmd_demo: (DEMO_RUN["weights"],),
@@ -253,9 +254,11 @@ def cmd_train_all(args) -> int:
     cfg = _train_config(args)
     _repeats(args.repeats)
     names = args.models or list(ARCHITECTURES)
-    for name in names:
+    for i, name in enumerate(names):
         if name not in ARCHITECTURES:
             raise InputError(f"--models {name!r}: choose from {', '.join(ARCHITECTURES)}")
+        if name in names[:i]:
+            raise InputError(f"--models {name}: given twice")
     check_mass("--max-load-g", args.max_load_g)
     for name in names:  # every model's folds checked before the twin runs
         try:
@@ -300,12 +303,17 @@ def results_table(reports) -> str:
     return "\n".join(lines)
 
 
+def _once(option, values) -> None:
+    """InputError if a value is given twice (the same file would run twice)."""
+    repeated = [v for i, v in enumerate(map(str, values)) if v in map(str, values[:i])]
+    if repeated:
+        raise InputError(f"{option} {repeated[0]}: given twice")
+
+
 def _evaluate_models(paths, dataset, source) -> dict:
     """{label: errors} per weights file; the label is the model's architecture, or the
     file as given when two files hold the same architecture (your GRU beside ours)."""
-    repeated = [p for i, p in enumerate(map(str, paths)) if p in map(str, paths[:i])]
-    if repeated:
-        raise InputError(f"--weights {repeated[0]}: given twice")
+    _once("--weights", paths)
     models = [(str(p), _load_weights(p)) for p in paths]  # validate every file first
     archs = [model.architecture for _, model in models]
     results = {}
@@ -371,6 +379,7 @@ def cmd_bench(args) -> int:
     _positive("--steps", args.steps)
     _horizon(args.horizon)
     paths = args.weights or [shipped_weights(name) for name in ARCHITECTURES]
+    _once("--weights", paths)
     models = [_controller_weights(p) for p in paths]  # validate every file first
     rows = [bench(m, args.horizon, args.steps, args.seed, log=_log) for m in models]
     print(f"median times [ms] on this host, N = {args.horizon}, {args.steps} calls each")

@@ -174,6 +174,7 @@ def plan(port, weights="gru", path="eight", neutral_mm=None, u0_deg=None, second
     doc = path_doc(model, path, neutral, u0_rad, seconds, neutral_from)
 
     stage = Path(stage) if stage is not None else STAGE_DIR
+    check_stage(stage)  # a dry run says so too
     p = Plan(stage)
     board_weights = f"weights/{source.name}"
     for m in modules:
@@ -217,13 +218,18 @@ def describe(p: Plan) -> str:
     return "\n".join(lines) + "\n"
 
 
+def check_stage(stage: Path) -> None:
+    """InputError unless ``stage`` is new, empty, or a staging folder deploy made."""
+    if stage.exists() and (not stage.is_dir() or (any(stage.iterdir())
+                                                  and not (stage / STAGE_MARKER).is_file())):
+        raise InputError(f"--stage {stage}: exists and was not made by nlsoft-min "
+                         "deploy; choose an empty or new folder")
+
+
 def write_stage(p: Plan) -> None:
     """Fill the staging folder (cleared first if an earlier deploy made it)."""
+    check_stage(p.stage)
     if p.stage.exists():
-        if not p.stage.is_dir() or (any(p.stage.iterdir())
-                                    and not (p.stage / STAGE_MARKER).is_file()):
-            raise InputError(f"--stage {p.stage}: exists and was not made by nlsoft-min "
-                             "deploy; choose an empty or new folder")
         shutil.rmtree(p.stage)
     for name, content in {STAGE_MARKER: "", **p.staged}.items():
         target = p.stage / name

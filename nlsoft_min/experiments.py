@@ -73,7 +73,8 @@ def plant_params(overrides) -> PlantParams:
         try:
             parsed = float(value) if not isinstance(current, int) else int(value)
         except ValueError:
-            raise InputError(f"--plant {item!r}: {value!r} is not a number") from None
+            kind = "a whole number" if isinstance(current, int) else "a number"
+            raise InputError(f"--plant {item!r}: {value!r} is not {kind}") from None
         if isinstance(current, np.ndarray) or not np.isfinite(parsed):
             raise InputError(f"--plant {item!r}: {key} cannot be set to {value!r} here")
         check_param(f"--plant {item!r}", key, parsed)

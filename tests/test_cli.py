@@ -270,6 +270,7 @@ def test_a_run_too_short_to_score_is_refused(tmp_path):
 @pytest.mark.parametrize("setting, fragment", [("load_g=-50", "mass"),
                                                ("stiffness_scale=-1", "> 0"),
                                                ("substeps=0", "> 0"),
+                                               ("substeps=1.5", "'1.5' is not a whole number"),
                                                ("sensor_noise=-0.01", ">= 0")])
 def test_plant_settings_out_of_range_are_refused(setting, fragment):
     assert_clean_error(run("track", "--plant", setting), "--plant", setting.split("=")[0],
@@ -368,7 +369,7 @@ def test_an_output_that_is_also_another_options_file_is_refused(log_csv, tmp_pat
     golden_file = tmp_path / "g.json"
     golden_file.write_text("{}")
     assert_clean_error(run("golden", "verify", golden_file, "--json", golden_file),
-                       "also given as --files")
+                       "also one of the golden files given")  # there is no --files option
     assert golden_file.read_text() == "{}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.json", "log.csv"]
 
@@ -442,3 +443,16 @@ def test_a_carry_state_model_is_refused_naming_its_file(tmp_path):
     for command in ("track", "robust", "disturb", "bench"):
         assert_clean_error(run(command, "--weights", path),
                            f"{path}: a carry_state model; the controller does not support")
+
+
+def test_a_model_or_weights_file_given_twice_and_a_file_as_the_stage_are_refused(tmp_path):
+    """Once: train-all blamed --out-dir for --models fc fc, bench ran fc twice, and a
+    dry run of deploy took a file as its staging folder."""
+    assert_clean_error(run("train-all", "--models", "fc", "fc", "--out-dir", tmp_path),
+                       "--models fc: given twice")
+    assert_clean_error(run("bench", "--weights", "fc", "fc"), "--weights fc: given twice")
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    assert_clean_error(run("deploy", "--port", "/dev/null", "--dry-run", "--stage", afile),
+                       f"--stage {afile}: exists and was not made by nlsoft-min deploy")
+    assert afile.read_text() == "mine" and sorted(tmp_path.iterdir()) == [afile]
