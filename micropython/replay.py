@@ -106,7 +106,8 @@ def _report(path, doc, u, u_step, total_us):
 def _error(path, e):
     """One JSON line for a file whose replay raised (a MemoryError on a small heap, a
     file the port cannot run): the file and the exception, so that the others go on."""
-    print(json.dumps({"file": path.split("/")[-1], "error": "%s: %s" % (type(e).__name__, e)}))
+    said = " ".join(str(e).split())  # one line, for the one line golden verify prints
+    print(json.dumps({"file": path.split("/")[-1], "error": "%s: %s" % (type(e).__name__, said)}))
 
 
 def _load(path):

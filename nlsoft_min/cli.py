@@ -254,15 +254,15 @@ def cmd_train_all(args) -> int:
     cfg = _train_config(args)
     _repeats(args.repeats)
     names = args.models or list(ARCHITECTURES)
-    for i, name in enumerate(names):
+    for name in names:
         if name not in ARCHITECTURES:
             raise InputError(f"--models {name!r}: choose from {', '.join(ARCHITECTURES)}")
-        if name in names[:i]:
-            raise InputError(f"--models {name}: given twice")
+    _once("--models", names)
     check_mass("--max-load-g", args.max_load_g)
+    planned = data.layout(args.repeats, args.data_seed)
     for name in names:  # every model's folds checked before the twin runs
         try:
-            check_data(name, data.layout(args.repeats, args.data_seed), args.folds, cfg)
+            check_data(name, planned, args.folds, cfg)
         except InputError as e:
             raise InputError(f"the data to collect ({name}): {e}") from None
     dataset = data.collect(args.repeats, args.data_seed, log=_log, max_load_g=args.max_load_g)
@@ -616,7 +616,7 @@ def cmd_golden(args) -> int:
     if args.steps is not None:
         _positive("--steps", args.steps)
     report = golden.verify(args.files or None, args.steps, tuple(args.runtimes),
-                           log=_log)
+                           log=_log, max_horizon=MAX_HORIZON)
     _write_json(args.json, report)
     keys = ("files", "max_abs_du_rad", "step_max_abs_du_rad", "float32_step_max_abs_du_rad",
             "float32_free_max_abs_du_rad", "passed")

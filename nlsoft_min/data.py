@@ -180,6 +180,12 @@ def collect(
         obs = plant.step(U[:, k])  # u_t applied during [t, t+1)
         if log is not None and ((k + 1) % every == 0 or k + 1 == T):
             log(f"collect: {100 * (k + 1) // T}% ({k + 1}/{T} steps)")
+    return _episodes(U, sensors, position_mm)
+
+
+def _episodes(U, sensors, position_mm) -> Dataset:
+    """The R runs of T samples, (R, T, ...) each, as one Dataset, episode after episode."""
+    R, T, _ = U.shape
     return Dataset(
         t_s=np.tile(np.arange(T) * DT_S, R),  # (R*T,)
         u_rad=U.reshape(R * T, M_SERVOS),
@@ -201,8 +207,7 @@ def layout(repeats: int, seed: int, params: PlantParams | None = None) -> Datase
     checks of what the data must hold (training folds) before the simulation runs."""
     U = _excitation(repeats, seed, params if params is not None else PlantParams())
     R, T, _ = U.shape  # (R, T, m)
-    return Dataset(t_s=np.tile(np.arange(T) * DT_S, R), u_rad=U.reshape(R * T, M_SERVOS),
-                   sensors=np.zeros((R * T, W_SENSORS)), position_mm=np.zeros((R * T, N_AXES)))
+    return _episodes(U, np.zeros((R, T, W_SENSORS)), np.zeros((R, T, N_AXES)))
 
 
 # ----------------------------------------------------------------------- files
@@ -367,8 +372,35 @@ def _parse_csv(path: Path) -> np.ndarray:
     return np.array(rows, dtype=float).reshape(len(rows), len(names))
 
 
+def _check_npz_sizes(path: Path) -> None:
+    """InputError if a member's .npy header claims more data than the member holds:
+    numpy allocates the claimed shape before it reads (1e12 elements asked for 7 TiB).
+    Members it cannot parse are left to np.load, which names the problem."""
+    claims = []  # (name, shape, bytes claimed, bytes held)
+    try:
+        with zipfile.ZipFile(path) as z:
+            for info in z.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                with z.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(f)
+                claims.append((info.filename[:-4], shape, math.prod(shape) * dtype.itemsize,
+                               info.file_size))
+    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error, lzma.LZMAError,
+            NotImplementedError, OSError):
+        return
+    for name, shape, claimed, held in claims:
+        if claimed > held:
+            raise InputError(f"{path}: array '{name}' claims shape {shape}, more data than "
+                             "the file holds")
+
+
 def _load_npz(path: Path) -> np.ndarray:
     """(T, 17) table in COLUMNS order from arrays t, u, l, y; InputError on any problem."""
+    _check_npz_sizes(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {name: z[name] for name in z.files}

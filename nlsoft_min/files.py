@@ -23,7 +23,8 @@ def shipped_weights(name: str) -> Path:
 
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, binary: bool = False):
-    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
+    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically
+    (or, if ``path`` is a symlink, the file it points to).
 
     The temporary file sits in the same folder (os.replace cannot cross file systems),
     under a unique name, opened with "x" so it never overwrites anything; its mode
@@ -31,15 +32,16 @@ def atomic_open(path: str | os.PathLike, binary: bool = False):
     left as it was; an OSError becomes an InputError naming ``path``.
     """
     path = Path(path)
-    if not path.parent.is_dir():
+    target = Path(os.path.realpath(path))  # through a symlink: the link stays a link
+    if not target.parent.is_dir():
         raise InputError(f"{path}: folder '{path.parent}' does not exist")
-    if path.exists() and not path.is_file():
+    if target.exists() and not target.is_file():
         raise InputError(f"{path}: not a regular file (a device or a pipe?), not replaced")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         with open(tmp, "xb" if binary else "x", encoding=None if binary else "utf-8") as f:
             yield f
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -64,13 +66,13 @@ def check_writable(name, path) -> None:
     """InputError naming ``name`` unless ``atomic_open`` can write ``path``: not a folder,
     nor a device or pipe (which it would replace), in a folder that takes a new file.
     Checked before any work, so that a command never fails at its last write."""
-    path = Path(path)
+    path = Path(os.path.realpath(path))  # where atomic_open writes
     if path.is_dir():
         raise InputError(f"{name}: is a folder, expected a file name")
     if path.exists() and not path.is_file():
         raise InputError(f"{name}: not a regular file (a device or a pipe?); "
                          "give a file name")
-    folder = path.resolve().parent
+    folder = path.parent
     if not folder.is_dir():
         raise InputError(f"{name}: folder {folder} does not exist")
     _probe(name, folder)

@@ -144,8 +144,9 @@ def record(out_dir=GOLDEN_DIR, weights_dir=ROOT / "weights", log=None) -> list:
     return written
 
 
-def read(path) -> dict:
-    """A golden file, checked enough to replay; InputError naming it otherwise."""
+def read(path, max_horizon: int | None = None) -> dict:
+    """A golden file, checked enough to replay; InputError naming it otherwise (also for
+    a horizon N over ``max_horizon``, where the command line draws the line)."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -168,6 +169,8 @@ def read(path) -> dict:
         recorded = ControllerConfig(**settings(config))
     except (InputError, TypeError, ValueError) as e:
         raise InputError(f"{path}: config: {e}") from None
+    if max_horizon is not None and recorded.N > max_horizon:  # Q (N n, N n): 72 N^2 B
+        raise InputError(f"{path}: config: N = {recorded.N}: at most {max_horizon}")
     if recorded.Nc != 1:  # set_recorded_state needs it
         raise InputError(f"{path}: config: Nc = {recorded.Nc}: a golden recording needs "
                          "Nc = 1 (its warm start is not recorded)")
@@ -188,18 +191,21 @@ def read(path) -> dict:
             raise InputError(f"{path}: '{key}' is not an array of numbers") from None
         if a.shape != shape:
             raise InputError(f"{path}: '{key}' has shape {a.shape}, expected {shape}")
+        rows = a.reshape(len(a), -1)  # (T, width); a 1-D array: one value per row
         if not np.all(np.isfinite(a)):
-            row = int(np.flatnonzero(~np.all(np.isfinite(a.reshape(len(a), -1)), axis=1))[0])
             raise InputError(f"{path}: '{key}' holds a value that is not a finite number "
-                             f"(NaN, or beyond float64) in row {row}")
+                             f"(NaN, or beyond float64) in row {_first_row(~np.isfinite(rows))}")
         if np.any(np.abs(a) > FLOAT32_MAX):  # verify replays it in float32 too
-            row = int(np.flatnonzero(np.any(np.abs(a.reshape(len(a), -1)) > FLOAT32_MAX,
-                                            axis=1))[0])
             raise InputError(f"{path}: '{key}' holds a value beyond float32's range "
-                             f"(+/-3.4e38) in row {row}")
+                             f"(+/-3.4e38) in row {_first_row(np.abs(rows) > FLOAT32_MAX)}")
     if doc.get("steps", T) != T:
         raise InputError(f"{path}: {T} recorded steps, but 'steps' says {doc['steps']}")
     return doc
+
+
+def _first_row(mask) -> int:
+    """The first row of ``mask`` (T, width) with a True in it."""
+    return int(np.flatnonzero(np.any(mask, axis=1))[0])
 
 
 def window(reference_mm, k: int, N: int):
@@ -349,8 +355,9 @@ def recorded_files() -> list:
 
 
 def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: bool = True,
-           log=None) -> dict:
-    """Replay golden files through the runtimes; the JSON of ``nlsoft-min golden verify``."""
+           log=None, max_horizon: int | None = None) -> dict:
+    """Replay golden files through the runtimes; the JSON of ``nlsoft-min golden verify``
+    (files with a horizon over ``max_horizon`` refused, see ``read``)."""
     files = recorded_files() if files is None else [Path(f) for f in files]
     if not files:
         raise InputError(f"{GOLDEN_DIR}: no golden files: run nlsoft-min golden record")
@@ -361,7 +368,7 @@ def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: boo
     for f in files:  # the report keys its episodes by file name
         if names.count(f.name) > 1:
             raise InputError(f"{f}: another golden file given has the name {f.name}")
-    docs = {f.name: read(f) for f in files}
+    docs = {f.name: read(f, max_horizon) for f in files}
     episodes = {name: {"model": d["model"], "mode": d["mode"],
                        "steps": len(d["sensors"][:steps]), "max_abs_du_rad": {}}
                 for name, d in docs.items()}

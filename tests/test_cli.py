@@ -185,6 +185,9 @@ def test_a_report_path_in_a_missing_folder_is_refused_before_any_work(log_csv, t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json"]
 
 
+@pytest.mark.skipif(not (os.path.isdir("/proc/self") and hasattr(os, "mkfifo")),
+                    reason="needs Linux's /proc (a folder that refuses files, even to root) "
+                           "and named pipes")
 def test_outputs_where_no_file_can_be_made_are_refused_before_any_work(log_csv, tmp_path):
     """/proc exists but takes no new file: the report was refused only at its write, after
     train had replaced the weights (a review found it); a pipe or a device given as the
@@ -456,3 +459,16 @@ def test_a_model_or_weights_file_given_twice_and_a_file_as_the_stage_are_refused
     assert_clean_error(run("deploy", "--port", "/dev/null", "--dry-run", "--stage", afile),
                        f"--stage {afile}: exists and was not made by nlsoft-min deploy")
     assert afile.read_text() == "mine" and sorted(tmp_path.iterdir()) == [afile]
+
+
+def test_running_out_of_memory_is_one_line(monkeypatch, capsys):
+    """The last guard: an input that asks for more than the machine has, where no check
+    caught it first, ends in one line, not a traceback."""
+    def vast(args):
+        raise MemoryError("Unable to allocate 65.5 TiB for an array")
+
+    monkeypatch.setattr(cli, "cmd_track", vast)
+    assert cli.main(["track"]) == 2
+    assert capsys.readouterr().err == ("nlsoft-min: error: out of memory: the input asks for "
+                                       "more than this machine has (Unable to allocate 65.5 "
+                                       "TiB for an array)\n")

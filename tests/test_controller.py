@@ -143,10 +143,20 @@ def test_limits_that_cross_or_leave_the_barrier_no_room_are_refused():
     with pytest.raises(InputError, match=r"^servo limits: need u_min_rad < u_max_rad, got "
                                          r"\(1.0, 0.0\) and \(0.0, 1.0\)$"):
         ControllerConfig(u_min_rad=(1.0, 0.0), u_max_rad=(0.0, 1.0))
+    beside = r"leaves servo 0 no commands inside its limits -1.0 .. 1.0 rad, POLE_MARGIN clear"
     with pytest.raises(InputError, match=r"^barrier b_rad \+/- r_rad / 2 = -10.0 \+/- 0.5: "
-                                         r"outside servo 0's limits -1.0 .. 1.0 rad$"):
+                       + beside):
         ControllerConfig(u_min_rad=(-1.0, -1.0), u_max_rad=(1.0, 1.0), b_rad=(-10.0, 0.0),
                          r_rad=(1.0, 1.0))
+    with pytest.raises(InputError, match=beside):  # overlaps the limits by less than margins
+        ControllerConfig(u_min_rad=(-1.0, -1.0), u_max_rad=(1.0, 1.0), b_rad=(-5.999, 0.0),
+                         r_rad=(10.0, 10.0))
+    for name in ("u_min_rad", "r_rad", "b_rad"):  # float32 (the board) would overflow
+        with pytest.raises(InputError, match=rf"^{name} = \(-1e\+39, 0.0\): need 2 finite "
+                                             r"numbers within \+/-3.4e\+38$"):
+            ControllerConfig(**{name: (-1e39, 0.0)})
+    with pytest.raises(InputError, match=r"^u_min_rad = array\(\[\[-1.\], \[-1.\]\]\): "):
+        ControllerConfig(u_min_rad=-np.ones((2, 1)))  # one line, though numpy's repr is two
     assert ControllerConfig(u_min_rad=np.array([-1, -1]), u_max_rad=[1, 1]).u_min_rad == \
         (-1.0, -1.0)  # any sequence of numbers, kept as floats
 

@@ -228,7 +228,8 @@ def test_npz_files_broken_inside_are_one_line(tmp_path):
     np.lib.format.write_array_header_1_0(member, header)
     with zipfile.ZipFile(vast, "w") as z:
         z.writestr("t.npy", member.getvalue() + bytes(8))
-    assert_load_fails_naming(vast, ["an array larger than this machine's memory"])
+    assert_load_fails_naming(vast, ["array 't' claims shape (1000000000000,), more data than "
+                                    "the file holds"])  # before numpy allocates it
 
 
 def test_npz_not_a_zip(tmp_path):

@@ -232,8 +232,7 @@ def _broken(doc, case):
     ("beyond float32", "b.json: 'u0_rad' holds a value beyond float32's range (+/-3.4e38) in "
                        "row 1"),  # once 8 lines of numpy warnings, not naming the file
     ("carry_state weights", "b.json: weights: a carry_state model"),  # once without the file
-    ("horizon beyond memory", "error: out of memory: the input asks for more than this "
-                              "machine has"),  # once a traceback
+    ("horizon beyond memory", "b.json: config: N = 1000000: at most 1000"),  # a traceback once
 ])
 def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):
     path = tmp_path / "b.json"

@@ -335,3 +335,23 @@ print(json.dumps(out))
     np.testing.assert_allclose(u_mp, u_np, rtol=0, atol=1e-12)
     lo, hi = np.array(config.u_min_rad), np.array(config.u_max_rad)
     assert np.all(np.isfinite(u_mp)) and np.all(u_mp >= lo) and np.all(u_mp <= hi)
+
+
+def test_a_barrier_wider_than_the_limits_makes_the_same_box_under_micropython():
+    """The branch that keeps POLE_MARGIN clear of a binding servo limit runs under the
+    interpreter as on the host: the same box, bit for bit. (Its refusal of limits too
+    close together needs float32, which this interpreter does not have:
+    test_controller.py checks it on the host.)"""
+    model = load_model(ROOT / "weights" / "fc.json")
+    host = Controller(model, ControllerConfig(r_rad=(10.0, 10.0), Nc=2))
+    out = run_mp('''
+import json
+from nlsoft.model import load_model
+from nlsoft.controller import Controller, ControllerConfig
+ctl = Controller(load_model("weights/fc.json"), ControllerConfig(r_rad=(10.0, 10.0), Nc=2))
+print(json.dumps([[float(v) for v in ctl.lo], [float(v) for v in ctl.hi]]))
+''')
+    assert out == [host.lo.tolist(), host.hi.tolist()]
+    lo, hi = np.tile(host.config.u_min_rad, 2), np.tile(host.config.u_max_rad, 2)
+    np.testing.assert_allclose(host.lo - lo, 1e-3 * (hi - lo), rtol=1e-12)  # the limits bind
+    np.testing.assert_allclose(hi - host.hi, 1e-3 * (hi - lo), rtol=1e-12)

@@ -237,10 +237,14 @@ def test_from_csv_input_errors(tmp_path, text, problem):
     assert "bad_path.csv" in msg and problem in msg and "\n" not in msg, msg
 
 
-def test_from_csv_takes_excels_byte_order_mark_and_refuses_a_pipe(tmp_path):
+def test_from_csv_takes_excels_byte_order_mark(tmp_path):
     f = tmp_path / "excel.csv"
     f.write_bytes("\ufefft,y0,y1,y2\n0,0,0,0\n1,1,2,3\n".encode())
     assert tr.from_csv(f, NEUTRAL).positions_mm.shape == (121, 3)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes on this system")
+def test_from_csv_refuses_a_pipe(tmp_path):
     pipe = tmp_path / "pipe.csv"
     os.mkfifo(pipe)  # reading it would wait for a writer for ever
     with pytest.raises(InputError, match="pipe.csv: not a regular file"):

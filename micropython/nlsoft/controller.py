@@ -13,7 +13,8 @@ It needs nothing but sensors in and commands out, so it drives any plant whose l
 trained the model. Motion capture is never used: alpha holds the model's own
 predictions, started from a known pose and position (``reset``).
 
-Whatever it is fed, ``step`` returns a finite command inside the servo limits: bad
+Whatever it is fed after ``reset``, ``step`` returns a finite command inside the servo
+limits (called before ``reset`` it raises InputError): bad
 sensors (NaN, Inf, out of range, not w numbers), a reference that is not (N, n), not
 finite or outside the workspace the model was trained on, or a solver that produces
 non-finite numbers make it hold the last safe command and set ``fault`` for that step.
@@ -28,7 +29,7 @@ from nlsoft.backend import FLOAT, np
 from nlsoft.cost import CostTerms
 from nlsoft.derivatives import EPS_DEFAULT, MODES, horizon_derivatives
 from nlsoft.errors import InputError
-from nlsoft.model import M_INPUTS, N_OUTPUTS, W_SENSORS
+from nlsoft.model import FLOAT32_MAX, M_INPUTS, N_OUTPUTS, W_SENSORS
 from nlsoft.predictor import control_selections, predict_horizon
 from nlsoft.solver import newton_iteration, project
 
@@ -107,36 +108,34 @@ class ControllerConfig:
             raise InputError(f"derivative mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if self.iterations < 1:
             raise InputError(f"iterations = {self.iterations}: need at least 1")
-        for name in ("u_min_rad", "u_max_rad", "r_rad", "b_rad"):  # None: from the limits
-            value = getattr(self, name)
-            if value is not None and _numbers(value, M_INPUTS) is None:
-                raise InputError(f"{name} = {value!r}: need {M_INPUTS} finite numbers")
-            setattr(self, name, value if value is None else _numbers(value, M_INPUTS))
+        self.u_min_rad = _checked_numbers("u_min_rad", self.u_min_rad, M_INPUTS)
+        self.u_max_rad = _checked_numbers("u_max_rad", self.u_max_rad, M_INPUTS)
         lo, hi = self.u_min_rad, self.u_max_rad
         if any(lo[i] >= hi[i] for i in range(M_INPUTS)):
             raise InputError(f"servo limits: need u_min_rad < u_max_rad, got {lo!r} and {hi!r}")
         for name, value, size in (("Q", self.Q, N_OUTPUTS), ("Lam", self.Lam, M_INPUTS)):
             if not _is_weight_matrix(value, size):
-                shown = " ".join(repr(value).split())  # one line, arrays too
-                raise InputError(f"{name} = {shown}: need {size} weights in "
+                raise InputError(f"{name} = {_shown(value)}: need {size} weights in "
                                  f"[0, {MAX_WEIGHT:g}], or a symmetric positive "
                                  f"semidefinite ({size}, {size}) matrix of such entries")
         if self.r_rad is None:
             self.r_rad = tuple(hi[i] - lo[i] for i in range(M_INPUTS))
         if self.b_rad is None:
             self.b_rad = tuple(0.5 * (hi[i] + lo[i]) for i in range(M_INPUTS))
+        self.r_rad = _checked_numbers("r_rad", self.r_rad, M_INPUTS)
+        self.b_rad = _checked_numbers("b_rad", self.b_rad, M_INPUTS)
         r, b = self.r_rad, self.b_rad
         if any(w <= 0.0 for w in r):
-            raise InputError(f"r_rad = {r!r}: need {M_INPUTS} finite numbers > 0")
-        for i in range(M_INPUTS):  # the commands live where the barrier meets the limits
-            if max(b[i] - 0.5 * r[i], lo[i]) >= min(b[i] + 0.5 * r[i], hi[i]):
+            raise InputError(f"r_rad = {r!r}: need {M_INPUTS} numbers > 0")
+        for i in range(M_INPUTS):
+            a, z = _command_box(lo[i], hi[i], r[i], b[i])
+            if not a < z:
                 raise InputError(f"barrier b_rad +/- r_rad / 2 = {b[i]!r} +/- {0.5 * r[i]!r}: "
-                                 f"outside servo {i}'s limits {lo[i]!r} .. {hi[i]!r} rad")
-        sensors = _numbers(self.sensor_range, 2)
-        if sensors is None or not sensors[0] < sensors[1]:
-            raise InputError(f"sensor_range = {self.sensor_range!r}: need two finite numbers, "
-                             "low < high")
-        self.sensor_range = sensors
+                                 f"leaves servo {i} no commands inside its limits {lo[i]!r} .. "
+                                 f"{hi[i]!r} rad, POLE_MARGIN clear of poles and limits")
+        self.sensor_range = _checked_numbers("sensor_range", self.sensor_range, 2)
+        if not self.sensor_range[0] < self.sensor_range[1]:
+            raise InputError(f"sensor_range = {self.sensor_range!r}: need low < high")
 
     def matrix(self, value, size):
         arr = np.array(value, dtype=FLOAT)  # MP: ulab's dtype codes
@@ -324,15 +323,33 @@ def _number(value):
         return None
 
 
-def _numbers(value, size):
-    """``value`` as a tuple of ``size`` finite floats, or None (text, NaN, another length)."""
+def _checked_numbers(name, value, size):
+    """``value`` as a tuple of ``size`` floats within float32's range (the board's), or
+    InputError naming setting ``name`` (text, NaN, another length, None)."""
     items = _sequence(value)
-    if items is None or len(items) != size:
-        return None
-    out = tuple(_number(v) for v in items)
-    if any(v is None or not math.isfinite(v) for v in out):
-        return None
+    out = None if items is None or len(items) != size else tuple(_number(v) for v in items)
+    if out is None or any(v is None or not abs(v) <= FLOAT32_MAX for v in out):
+        raise InputError(f"{name} = {_shown(value)}: need {size} finite numbers within "
+                         f"+/-{FLOAT32_MAX:.3g}")
     return out
+
+
+def _shown(value) -> str:
+    """repr(value) on one line (an array's repr spans lines)."""
+    return " ".join(repr(value).split())
+
+
+def _command_box(lo, hi, r, b):
+    """One servo's command interval [rad] as Controller makes it (here in float64):
+    POLE_MARGIN of the barrier width r inside its poles b +/- r/2, within the limits
+    lo .. hi and, where a limit binds, POLE_MARGIN of their span inside it."""
+    inner = POLE_MARGIN * ((b + 0.5 * r) - (b - 0.5 * r))
+    a, z = max(b - 0.5 * r + inner, lo), min(b + 0.5 * r - inner, hi)
+    if a <= lo:
+        a = lo + POLE_MARGIN * (hi - lo)
+    if z >= hi:
+        z = hi - POLE_MARGIN * (hi - lo)
+    return a, z
 
 
 def _positive_semidefinite(W) -> bool:
