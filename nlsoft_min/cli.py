@@ -886,6 +886,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(error) -> str:
+    """The error's text on one line: line breaks written as \\n."""
+    return str(error).replace("\r", "\\r").replace("\n", "\\n")
+
+
 def main(argv=None) -> int:
     global _json_stdout
     parser = build_parser()
@@ -893,6 +898,10 @@ def main(argv=None) -> int:
     if getattr(args, "func", None) is cmd_golden and args.action == "verify":
         # golden verify --steps 2 FILE: argparse fills the files positional (nargs *) at the
         # first option, empty, and leaves the files after it over
+        if "--" in extra:  # golden verify --steps 2 -- FILE: all after it are files
+            i = extra.index("--")
+            args.files += extra[i + 1:]
+            extra = extra[:i]
         args.files += [a for a in extra if not a.startswith("-")]
         extra = [a for a in extra if a.startswith("-")]
     if extra:
@@ -904,12 +913,12 @@ def main(argv=None) -> int:
         _check_common(args)
         with contextlib.redirect_stdout(summary):
             return args.func(args)
-    except InputError as e:
-        sys.stderr.write(f"nlsoft-min: error: {e}\n")
+    except InputError as e:  # one line, even for a file name with a newline in it
+        sys.stderr.write(f"nlsoft-min: error: {_one_line(e)}\n")
         return 2
     except MemoryError as e:  # an input that asks for more than the machine has
         sys.stderr.write(f"nlsoft-min: error: out of memory: the input asks for more than "
-                         f"this machine has ({' '.join(str(e).split()) or 'MemoryError'})\n")
+                         f"this machine has ({_one_line(e) or 'MemoryError'})\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("nlsoft-min: interrupted\n")

@@ -461,6 +461,11 @@ def test_a_model_or_weights_file_given_twice_and_a_file_as_the_stage_are_refused
     assert afile.read_text() == "mine" and sorted(tmp_path.iterdir()) == [afile]
 
 
+def test_a_file_name_with_a_line_break_stays_one_error_line(tmp_path):
+    assert_clean_error(run("collect", "--repeats", 1, "--out", tmp_path / "no\ndir" / "x.csv"),
+                       "no\\ndir/x.csv: folder", "no\\ndir does not exist")
+
+
 def test_running_out_of_memory_is_one_line(monkeypatch, capsys):
     """The last guard: an input that asks for more than the machine has, where no check
     caught it first, ends in one line, not a traceback."""

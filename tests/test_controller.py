@@ -179,6 +179,23 @@ def test_a_barrier_wider_than_the_limits_keeps_float32_commands_inside(mode):
         Controller(model, ControllerConfig(u_min_rad=(0.1, 0.1), u_max_rad=(0.1 + 1e-9,) * 2))
 
 
+def test_a_sensor_object_that_raises_is_a_sensor_fault():
+    """Any exception out of reading the inputs (here RuntimeError from __float__, which
+    once escaped step) is a fault: the last command is held."""
+    class Broken:
+        def __float__(self):
+            raise RuntimeError("the ADC driver failed")
+
+    ctl = Controller(GRU)
+    ctl.reset(U0, Y0)
+    ref = np.tile(Y0, (ctl.config.N, 1))
+    u = ctl.step(OBS0.sensors, ref)
+    held = ctl.step([Broken()] * W_SENSORS, ref)
+    assert ctl.fault == "sensors" and np.array_equal(held, u)
+    assert ctl.step(OBS0.sensors, [[Broken()] * N_OUTPUTS] * ctl.config.N) is not None
+    assert ctl.fault == "reference"
+
+
 def test_step_before_reset_is_refused():
     with pytest.raises(InputError, match="before reset"):
         Controller(GRU).step(OBS0.sensors, np.tile(Y0, (ControllerConfig().N, 1)))

@@ -149,6 +149,10 @@ def test_golden_files_may_follow_the_options(tmp_path):
     episodes = json.loads(out.read_text())["episodes"]
     assert sorted(episodes) == sorted(f.name for f in FILES[:2])
     assert all(e["steps"] == 2 for e in episodes.values())
+    done = cli("golden", "verify", "--steps", "2", "--runtimes", "nlsoft_min", "--json",
+               str(out), "--", str(FILES[2]))  # after --, files only
+    assert done.returncode == 0, done.stderr
+    assert list(json.loads(out.read_text())["episodes"]) == [FILES[2].name]
     done = cli("golden", "verify", "--steps", "2", str(FILES[0]), "--bogus")
     assert done.returncode == 2 and "error: unrecognized arguments: --bogus\n" in done.stderr
     for args, said in (((str(FILES[0]), "--out-dir", str(tmp_path)),

@@ -279,7 +279,7 @@ def _as_array(value, dtype):
     lists, objects): the controller then faults instead of raising."""
     try:
         return np.array(value, dtype=dtype)
-    except (TypeError, ValueError, OverflowError):
+    except Exception:  # whatever an object's __float__ or __len__ raises: a fault
         return None
 
 
