@@ -372,6 +372,12 @@ def _parse_csv(path: Path) -> np.ndarray:
     return np.array(rows, dtype=float).reshape(len(rows), len(names))
 
 
+# What reading a broken .npz raises: not a zip, pickled objects, corrupt compressed data,
+# an unknown compression.
+NPZ_ERRORS = (ValueError, EOFError, zipfile.BadZipFile, zlib.error, lzma.LZMAError,
+              NotImplementedError)
+
+
 def _check_npz_sizes(path: Path) -> None:
     """InputError if a member's .npy header claims more data than the member holds:
     numpy allocates the claimed shape before it reads (1e12 elements asked for 7 TiB).
@@ -389,8 +395,7 @@ def _check_npz_sizes(path: Path) -> None:
                     shape, _, dtype = read_header(f)
                 claims.append((info.filename[:-4], shape, math.prod(shape) * dtype.itemsize,
                                info.file_size))
-    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error, lzma.LZMAError,
-            NotImplementedError, OSError):
+    except NPZ_ERRORS + (OSError,):
         return
     for name, shape, claimed, held in claims:
         if claimed > held:
@@ -404,9 +409,7 @@ def _load_npz(path: Path) -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {name: z[name] for name in z.files}
-    # not a zip, pickled objects, corrupt compressed data, an unknown compression
-    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error, lzma.LZMAError,
-            NotImplementedError) as e:
+    except NPZ_ERRORS as e:
         raise InputError(
             f"{path}: not a valid .npz file (expected numeric arrays t, u, l, y "
             "as written by numpy.savez)"

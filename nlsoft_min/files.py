@@ -32,11 +32,9 @@ def atomic_open(path: str | os.PathLike, binary: bool = False):
     left as it was; an OSError becomes an InputError naming ``path``.
     """
     path = Path(path)
-    target = Path(os.path.realpath(path))  # through a symlink: the link stays a link
+    target = _target(path, path)
     if not target.parent.is_dir():
         raise InputError(f"{path}: folder '{path.parent}' does not exist")
-    if target.exists() and not target.is_file():
-        raise InputError(f"{path}: not a regular file (a device or a pipe?), not replaced")
     tmp = target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         with open(tmp, "xb" if binary else "x", encoding=None if binary else "utf-8") as f:
@@ -66,16 +64,21 @@ def check_writable(name, path) -> None:
     """InputError naming ``name`` unless ``atomic_open`` can write ``path``: not a folder,
     nor a device or pipe (which it would replace), in a folder that takes a new file.
     Checked before any work, so that a command never fails at its last write."""
-    path = Path(os.path.realpath(path))  # where atomic_open writes
-    if path.is_dir():
+    if Path(path).is_dir():
         raise InputError(f"{name}: is a folder, expected a file name")
-    if path.exists() and not path.is_file():
-        raise InputError(f"{name}: not a regular file (a device or a pipe?); "
-                         "give a file name")
-    folder = path.parent
+    folder = _target(name, path).parent
     if not folder.is_dir():
         raise InputError(f"{name}: folder {folder} does not exist")
     _probe(name, folder)
+
+
+def _target(name, path) -> Path:
+    """The file ``atomic_open`` replaces for ``path``: through a symlink (the link stays a
+    link); InputError naming ``name`` if it exists and is not a regular file."""
+    target = Path(os.path.realpath(path))
+    if target.exists() and not target.is_file():
+        raise InputError(f"{name}: not a regular file (a device or a pipe?), not replaced")
+    return target
 
 
 def _probe(name, folder: Path) -> None:
