@@ -6,15 +6,18 @@ One period of ``App.run``, for sample k of the reference path:
     l = normalise(raw, max_raw)              calibration maxima, clipped to [0, 1]
     u = ctl.step(l, y_ref(k+1 .. k+N))       nlsoft.controller: u_k (2,) [rad]
     bus.goal(servo.ticks(u))                 Dynamixel SYNC_WRITE to Goal Position
+    bus.ping(id) every SERVO_STATUS_EVERY    one servo in turn: its Error byte
     watchdog.feed(); telemetry every TELEMETRY_EVERY samples; sleep to the next period
 
 ``main`` is the board's whole sequence: after a watchdog reset it only turns the torque
 off; otherwise it loads the model and path, starts the watchdog, calibrates when
 calibration.json is missing, moves to the start pose, tracks the path to its end (the
 path does not wrap around: the servos then hold its last command) and idles feeding the
-watchdog. FAULT_STOP_STEPS faulty steps in a row, OVERRUN_STOP_STEPS periods in a row
-late by more than OVERRUN_STOP_LATE, or any exception (Ctrl-C too), make a safe stop:
-torque off on both servos, the loop does not resume.
+watchdog. Before either turns the torque on, every servo must answer a PING.
+FAULT_STOP_STEPS faulty steps in a row, OVERRUN_STOP_STEPS periods in a row late by more
+than OVERRUN_STOP_LATE, a servo that reports an error of SERVO_STOP_ERRORS or leaves
+SERVO_STATUS_MISSES PINGs in a row unanswered, or any exception (Ctrl-C too), make a safe
+stop: torque off on both servos, the loop does not resume.
 
 On the board MicroPython runs this file at boot as __main__; it starts ``main`` only when
 ``sys.platform == "esp32"`` and config.AUTORUN, so the tests import it freely. Telemetry
@@ -192,6 +195,7 @@ class App:
         self.pacer = Pacer(hw.clock, self.period_us)
         self.k = 0  # samples run
         self.overruns = 0  # periods that ended late
+        self.misses = [0] * len(cfg.SERVO_IDS)  # PINGs in a row each servo left unanswered
         self.stopped = None  # reason of the safe stop, None while running
 
     # ------------------------------------------------------------------ calibration
@@ -202,6 +206,7 @@ class App:
         CALIBRATION_FILE. Returns max_raw (w,) [raw units]."""
         cfg, hw = self.cfg, self.hw
         w = W_SENSORS
+        self.check_servos()
         hw.bus.moving_speed(cfg.START_MOVING_SPEED)
         poses = [[math.radians(a) for a in pose] for pose in cfg.CALIBRATION_POSES_DEG]
         n_move = max(1, round(cfg.CALIBRATION_MOVE_S * cfg.RATE_HZ))  # samples per ramp
@@ -248,6 +253,7 @@ class App:
         cfg, hw = self.cfg, self.hw
         if self.max_raw is None:
             raise SetupError(f"{cfg.CALIBRATION_FILE} missing: calibrate first")
+        self.check_servos()
         hw.bus.moving_speed(cfg.START_MOVING_SPEED)
         hw.bus.goal(self.servo.ticks(self.path.u0_rad))
         hw.bus.torque(True)  # after speed and goal: the servo's RAM may hold a stale goal
@@ -271,9 +277,10 @@ class App:
 
     def run(self):
         """One control step per period from sample 0 until the path ends ("end of path"),
-        FAULT_STOP_STEPS faulty steps in a row made a safe stop ("fault: <kind>") or
+        FAULT_STOP_STEPS faulty steps in a row made a safe stop ("fault: <kind>"),
         OVERRUN_STOP_STEPS periods in a row late by more than OVERRUN_STOP_LATE of the period
-        did ("overrun: ..."); returns that reason."""
+        did ("overrun: ...") or a servo's status did ("servo 1 (ID 1): overload", "servo 2
+        (ID 2): no answer to 3 PINGs in a row"); returns that reason."""
         cfg, hw, ctl, clock = self.cfg, self.hw, self.ctl, self.hw.clock
         faulty = 0  # faulty steps in a row
         late = 0  # periods in a row late by more than OVERRUN_STOP_LATE
@@ -286,6 +293,10 @@ class App:
             l = self.l_missing if raw is None else rig.normalise(raw, self.max_raw, self.l)
             u = ctl.step(l, self.path.window(k))  # (m,) [rad]
             hw.bus.goal(self.servo.ticks(u))
+            servo_fault = None
+            if cfg.SERVO_STATUS_EVERY and (k + 1) % cfg.SERVO_STATUS_EVERY == 0:
+                servo_fault = self.servo_status((k + 1) // cfg.SERVO_STATUS_EVERY
+                                                % len(cfg.SERVO_IDS))
             hw.watchdog.feed()
             loop_us = clock.ticks_diff(clock.ticks_us(), t0)
             self.k = k + 1
@@ -299,6 +310,9 @@ class App:
             if faulty >= cfg.FAULT_STOP_STEPS:
                 self.stopped = safe_stop(hw, self.k, "fault: " + ctl.fault)
                 return self.stopped
+            if servo_fault is not None:
+                self.stopped = safe_stop(hw, self.k, servo_fault)
+                return self.stopped
             late_us = self.pacer.wait()
             self.overruns += 1 if late_us > 0 else 0
             late = late + 1 if late_us > late_us_max else 0
@@ -308,6 +322,41 @@ class App:
                 return self.stopped
         stream_stop(hw, "end of path")
         return "end of path"
+
+    # ------------------------------------------------------------------ servo status
+    def ping(self, i):
+        """PING servo i (0-based): None without an answer, else the errors of
+        SERVO_STOP_ERRORS its Error byte reports ([]: none)."""
+        cfg = self.cfg
+        status = self.hw.bus.ping(cfg.SERVO_IDS[i], cfg.SERVO_REPLY_TIMEOUT_US)
+        if status is None:
+            return None
+        return [e for e in status.errors() if e in cfg.SERVO_STOP_ERRORS]
+
+    def check_servos(self):
+        """Before the torque goes on: SetupError unless every servo answers a PING
+        without an error of SERVO_STOP_ERRORS (none is PINGed if SERVO_STATUS_EVERY = 0)."""
+        cfg = self.cfg
+        for i in range(len(cfg.SERVO_IDS) if cfg.SERVO_STATUS_EVERY else 0):
+            errors = self.ping(i)
+            if errors is None:
+                raise SetupError(f"{_servo_name(cfg, i)}: no answer to a PING within "
+                                 f"{cfg.SERVO_REPLY_TIMEOUT_US} us (check its ID, DXL_UART's "
+                                 "baud rate, the RX line and the servo's power; "
+                                 "SERVO_STATUS_EVERY = 0 runs without PINGs)")
+            if errors:
+                raise SetupError(f"{_servo_name(cfg, i)}: " + " and ".join(errors))
+
+    def servo_status(self, i):
+        """PING servo i in the loop: the reason for a safe stop, or None."""
+        cfg = self.cfg
+        errors = self.ping(i)
+        self.misses[i] = self.misses[i] + 1 if errors is None else 0
+        if errors:
+            return f"{_servo_name(cfg, i)}: " + " and ".join(errors)
+        if self.misses[i] >= cfg.SERVO_STATUS_MISSES:
+            return f"{_servo_name(cfg, i)}: no answer to {self.misses[i]} PINGs in a row"
+        return None
 
     def stream(self, k, raw, u, loop_us):
         """LINK_STREAM: sample k's raw counts (when read, and finite: a serial sensor
@@ -370,6 +419,10 @@ def main(cfg, hw, hold_s=None):
         safe_stop(hw, app.k if app is not None else 0, f"exception: {e!r}")
         raise
     return reason
+
+
+def _servo_name(cfg, i):
+    return f"servo {i + 1} (ID {cfg.SERVO_IDS[i]})"
 
 
 def _read(storage, name):

@@ -7,8 +7,10 @@ in the tests on simulated pins, UARTs and clocks, under CPython and under MicroP
 (tests/test_esp32_app.py).
 
 The Dynamixel packets come from ``nlsoft.dynamixel`` (Protocol 1.0, ROBOTIS e-Manual;
-docs/protocol.md): SYNC_WRITE to the broadcast ID. A broadcast gets no status packet back (same page), so this application only ever writes
-to the bus. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on,
+docs/protocol.md): SYNC_WRITE to the broadcast ID for every command. A broadcast gets no
+status packet back (same page), so the application PINGs one servo at a time to read its
+Error byte (``DynamixelBus.ping``): a servo that cut its torque on overload or
+overheating says so there. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on,
 0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg
 a tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick,
 0 = the motor's full speed without speed control).
@@ -52,7 +54,8 @@ class ServoMap:
 
 
 class DynamixelBus:
-    """Servos on a half-duplex Dynamixel bus: SYNC_WRITE packets through ``uart``.
+    """Servos on a half-duplex Dynamixel bus: SYNC_WRITE packets through ``uart``, and
+    PINGs answered on it.
 
     dir_pin high while transmitting (e-Manual "Communication Circuit": DIRECTION485 high
     sends TxD to D+/D-), then, once ``uart.flush()`` returns (all bytes handed to the
@@ -74,6 +77,35 @@ class DynamixelBus:
         self.clock.sleep_us(self.char_us)
         self.dir_pin.value(0)
         self.packets += 1
+
+    def ping(self, servo_id, timeout_us):
+        """PING servo ``servo_id``: its status packet (dxl.Status, whose Error byte holds
+        the servo's alarms), or None when no valid one from it came within timeout_us of
+        the request's end. What the UART heard before the request (a late reply) and
+        while sending it (a transceiver that echoes) is dropped: the servo answers only
+        after its Return Delay Time (e-Manual, address 5; 0.5 ms from the factory)."""
+        self.drain()
+        self.send(dxl.ping_packet(servo_id))
+        self.drain()
+        decoder = dxl.StreamDecoder()
+        clock = self.clock
+        t0 = clock.ticks_us()
+        while True:
+            n = self.uart.any()
+            if n:
+                for status in decoder.feed(self.uart.read(n)):
+                    if status.servo_id == servo_id:
+                        return status
+            elif clock.ticks_diff(clock.ticks_us(), t0) >= timeout_us:
+                return None
+            else:
+                clock.sleep_us(self.char_us)
+
+    def drain(self):
+        """Drop the bytes the UART holds."""
+        n = self.uart.any()
+        if n:
+            self.uart.read(n)
 
     def goal(self, ticks):
         """Goal Position (address 30) of every servo, ticks (m,) [ticks], in one packet."""
@@ -436,7 +468,7 @@ def board(cfg):
                                 W_SENSORS, cfg.SENSOR_MAX_STALE_READS)
     else:
         raise ValueError(f"SENSOR_SOURCE {cfg.SENSOR_SOURCE!r}: choose 'adc' or 'serial'")
-    bus = DynamixelBus(_uart(machine, cfg.DXL_UART),
+    bus = DynamixelBus(_uart(machine, cfg.DXL_UART, timeout=0),
                        machine.Pin(cfg.DXL_DIR_PIN, machine.Pin.OUT, value=0),
                        cfg.SERVO_IDS, cfg.DXL_UART["baudrate"], clock)
     return Hardware(sensors, bus, clock, Watchdog(), Storage(""), emit, reset, host_link)

@@ -15,6 +15,8 @@ from nlsoft.model import W_SENSORS
 
 TICKS_PERIOD = 1 << 30  # MicroPython's time.ticks_us wraps at 2**30 on the ESP32 port
 TICKS_HALF = TICKS_PERIOD // 2
+RETURN_DELAY_US = 500  # [us] an RX-64's Return Delay Time from the factory (e-Manual)
+CHAR_US = 174  # [us] one 10-bit character at config.DXL_UART's 57600 bit/s, rounded up
 
 
 class Recorder:
@@ -73,21 +75,56 @@ class FakePin:
 
 
 class FakeBusUart:
-    """The Dynamixel UART: records writes; keeps the last goal [ticks] per servo id."""
+    """The Dynamixel UART and the servos on it: records writes; keeps the last goal
+    [ticks] per servo id; the servos answer PINGs.
 
-    def __init__(self, recorder):
+    errors: {servo id: [Error byte of its answer to PING 0, 1, ...]}, the last one
+    repeated, None for no answer; servos not named answer without error. An answer can be
+    read RETURN_DELAY_US plus its own transmission after the PING was written. echo: the
+    transceiver hears what is sent, so every write can be read back at once.
+    """
+
+    def __init__(self, recorder, clock, errors=None, echo=False):
         self.recorder = recorder
+        self.clock = clock
         self.goal = {}
+        self.errors = errors or {}
+        self.echo = echo
+        self.pings = {}  # PINGs received per servo id
+        self.rx = b""
+        self.answer = None  # (bytes, tick from which they can be read)
 
     def write(self, data):
         self.recorder.events.append("write")
         self.recorder.packets.append(list(data))
+        if self.echo:
+            self.rx += bytes(data)
         if data[4] == dxl.INSTR_SYNC_WRITE and data[5] == rig.ADDR_GOAL_POSITION:
             for j in range(7, len(data) - 1, 3):
                 self.goal[data[j]] = data[j + 1] + 256 * data[j + 2]
+        if data[4] == dxl.INSTR_PING:
+            n = self.pings.get(data[2], 0)
+            self.pings[data[2]] = n + 1
+            errors = self.errors.get(data[2], [0])
+            error = errors[min(n, len(errors) - 1)]
+            if error is not None:
+                answer = dxl.status_packet(data[2], error)
+                us = RETURN_DELAY_US + CHAR_US * (len(data) + len(answer))
+                self.answer = (answer, self.clock.ticks_add(self.clock.now, us))
 
     def flush(self):
         self.recorder.events.append("flush")
+
+    def any(self):
+        if self.answer is not None and self.clock.ticks_diff(self.clock.now,
+                                                             self.answer[1]) >= 0:
+            self.rx += self.answer[0]
+            self.answer = None
+        return len(self.rx)
+
+    def read(self, n):
+        out, self.rx = self.rx[:n], self.rx[n:]
+        return out or None
 
 
 class FakeWatchdog:
@@ -166,18 +203,20 @@ def settings(**overrides):
     return config
 
 
-def hardware(recorder, clock, sensors, reset_by_watchdog=False):
-    """rig.Hardware on the fakes: the bus writes to a FakeBusUart (returned too)."""
-    uart = FakeBusUart(recorder)
+def hardware(recorder, clock, sensors, reset_by_watchdog=False, **servos):
+    """rig.Hardware on the fakes: the bus is a FakeBusUart(recorder, clock, **servos)
+    (returned too)."""
+    uart = FakeBusUart(recorder, clock, **servos)
     bus = rig.DynamixelBus(uart, FakePin(recorder), config.SERVO_IDS,
                            config.DXL_UART["baudrate"], clock)
     return rig.Hardware(sensors, bus, clock, FakeWatchdog(recorder), rig.Storage(""),
                         recorder.emit, reset_by_watchdog), uart
 
 
-def adc_hardware(recorder, clock, **feed):
-    """Hardware whose sensors are 11 FakeAdc channels on one Feed(**feed)."""
-    hw, uart = hardware(recorder, clock, None)
+def adc_hardware(recorder, clock, servos=None, **feed):
+    """Hardware whose sensors are 11 FakeAdc channels on one Feed(**feed); servos: the
+    FakeBusUart's keyword arguments."""
+    hw, uart = hardware(recorder, clock, None, **(servos or {}))
     source = Feed(clock, uart, **feed)
     hw.sensors = rig.AdcSensors([FakeAdc(source, i) for i in range(W_SENSORS)])
     return hw, source

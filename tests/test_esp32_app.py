@@ -90,10 +90,13 @@ def parse(packet):
 
 
 def sync_writes(packets):
-    """[(start address, {servo id: value})] of SYNC_WRITE packets (little-endian values)."""
+    """[(start address, {servo id: value})] of the SYNC_WRITE packets (little-endian
+    values); the PINGs between them (``pings``) are left out, every other packet fails."""
     out = []
     for p in packets:
         servo_id, instr, params = parse(p)
+        if instr == 0x01 and not params:
+            continue
         assert (servo_id, instr) == (0xFE, 0x83), p
         addr, n = params[0], params[1]
         items = [params[i:i + n + 1] for i in range(2, len(params), n + 1)]
@@ -101,6 +104,11 @@ def sync_writes(packets):
         out.append((addr, {it[0]: sum(b << (8 * j) for j, b in enumerate(it[1:]))
                            for it in items}))
     return out
+
+
+def pings(packets):
+    """[(index of the packet, servo id)] of the PINGs (instruction 0x01, no parameters)."""
+    return [(i, parse(p)[0]) for i, p in enumerate(packets) if parse(p)[1:] == (0x01, [])]
 
 
 def telemetry(lines):
@@ -336,6 +344,7 @@ reason = app.run()
 rec.dump(reason=reason, overruns=app.overruns, k=app.k, now=clock.now)
 """, board_files(weights, path, [ADC_FULL] * 11))
     assert out["reason"] == "end of path" and out["k"] == LOOP_STEPS
+    assert pings(out["packets"]) == [(0, 1), (1, 2)]  # each servo answered before any move
     writes = sync_writes(out["packets"])  # every packet parses, checksums hold
     u0_ticks = {i + 1: math.floor(512 + u * TICKS_PER_RAD + 0.5)
                 for i, u in enumerate(U0_RAD)}
@@ -445,6 +454,101 @@ rec.dump(reason=reason, k=app.k, overruns=app.overruns)
     else:
         assert out["reason"] == "end of path" and out["k"] == steps == out["overruns"]
         assert sync_writes(out["packets"])[-1][0] == 30  # still tracking: a goal
+
+
+STATUS_EVERY = 4  # [samples] SERVO_STATUS_EVERY in the servo-status tests
+RETURN_DELAY_US = 500  # [us] the fake servos' Return Delay Time, the RX-64's factory value
+# A loop PING: the request's one-character wait, then polls one character apart until the
+# answer (6 bytes out, the delay, 6 bytes back at 57600 bit/s) can be read: 2610 us.
+PING_US = CHAR_US * math.ceil((RETURN_DELAY_US + 12 * CHAR_US) / CHAR_US)
+# Unanswered: the wait, then polls until SERVO_REPLY_TIMEOUT_US (3000) has passed: 3306 us.
+UNANSWERED_PING_US = CHAR_US + CHAR_US * math.ceil(3000 / CHAR_US)
+
+
+@pytest.mark.parametrize("errors, echo, stop_k, reason", [
+    # servo 2's PINGs: at start, then samples 4, 12, ...; its third answer says overload
+    ({2: [0, 0, 0x20]}, False, 12, "servo 2 (ID 2): overload"),
+    # servo 1's PINGs at samples 8, 16, 24 go unanswered: SERVO_STATUS_MISSES = 3
+    ({1: [0, None]}, False, 24, "servo 1 (ID 1): no answer to 3 PINGs in a row"),
+    ({1: [0, None, None, 0, None]}, False, None, None),  # an answer resets the count
+    ({1: [0, 0x08 | 0x10]}, False, None, None),  # range, checksum: not SERVO_STOP_ERRORS
+    ({1: [0, 0x24]}, False, 8, "servo 1 (ID 1): overheating and overload"),
+    # A transceiver that echoes: the PING heard back reads as a status packet from ID 1
+    # with Error byte 0x01, "input voltage", unless the bus drops it.
+    ({}, True, None, None),
+])
+def test_servo_status_makes_a_safe_stop(board, errors, echo, stop_k, reason):
+    steps = 26
+    counts = twin_sensor_counts(SETTLE_READS + steps)
+    settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc", SERVO_STATUS_EVERY=STATUS_EVERY)
+    servos = {"errors": errors, "echo": echo}
+    out = board(f"""
+import fakes, main
+cfg = fakes.settings(**{settings!r})
+rec = fakes.Recorder()
+hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={servos!r}, rows={counts!r},
+                              work_us={WORK_US})
+app = main.App(cfg, hw)
+app.start()
+reason = app.run()
+rec.dump(reason=reason, k=app.k, stopped=app.stopped)
+""", board_files("fc", eight_path("fc", steps + 1), [ADC_FULL] * 11))
+    k = steps if stop_k is None else stop_k
+    assert (out["reason"], out["k"], out["stopped"]) == (
+        ("end of path", steps, None) if reason is None else (reason, stop_k, reason))
+    packets = out["packets"]
+    assert packets[0] == [0xFF, 0xFF, 0x01, 0x02, 0x01, 0xFB]  # PING ID 1 (e-Manual, Ping)
+    assert packets[1] == [0xFF, 0xFF, 0x02, 0x02, 0x01, 0xFA]
+    loop_pings = [servo for _, servo in pings(packets)[2:]]
+    assert loop_pings == [2, 1] * (k // (2 * STATUS_EVERY)) + [2] * (k // STATUS_EVERY % 2)
+    writes = sync_writes(packets)
+    assert writes[2] == (24, {1: 1, 2: 1})  # the torque goes on after both answered
+    if reason is not None:
+        assert out["lines"][-1] == f"STOP,{stop_k},{reason}"
+        assert writes[-1] == (24, {1: 0, 2: 0})  # torque off
+    loop_us, sent = [], {1: 1, 2: 1}  # PINGs each servo had; number 0 at the start
+    for j in range(k):
+        loop_us.append(WORK_US + CHAR_US)
+        if (j + 1) % STATUS_EVERY == 0:
+            servo = (j + 1) // STATUS_EVERY % 2 + 1
+            answers = errors.get(servo, [0])
+            answered = answers[min(sent[servo], len(answers) - 1)] is not None
+            sent[servo] += 1
+            loop_us[-1] += PING_US if answered else UNANSWERED_PING_US
+    assert [r["loop_us"] for r in telemetry(out["lines"])] == loop_us
+
+
+@pytest.mark.parametrize("errors, message", [
+    ({2: [None]}, "servo 2 (ID 2): no answer to a PING within 3000 us (check its ID, "
+                  "DXL_UART's baud rate, the RX line and the servo's power; "
+                  "SERVO_STATUS_EVERY = 0 runs without PINGs)"),
+    ({1: [0x04]}, "servo 1 (ID 1): overheating"),
+    ({1: [None]}, None),  # SERVO_STATUS_EVERY = 0: no PING, as for a bus without RX
+])
+def test_the_servos_must_answer_before_the_torque_goes_on(board, errors, message):
+    settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc",
+                    SERVO_STATUS_EVERY=60 if message else 0)
+    out = board(f"""
+import fakes, main
+cfg = fakes.settings(**{settings!r})
+rec = fakes.Recorder()
+hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={{"errors": {errors!r}}},
+                              rows=[[30000] * 11])
+app = main.App(cfg, hw)
+try:
+    app.start()
+    error = None
+except main.SetupError as e:
+    error = str(e)
+rec.dump(error=error)
+""", board_files("fc", eight_path("fc", 10), [ADC_FULL] * 11))
+    assert out["error"] == message
+    if message is None:
+        assert pings(out["packets"]) == []
+        assert sync_writes(out["packets"])[2] == (24, {1: 1, 2: 1})
+    else:
+        assert [servo for _, servo in pings(out["packets"])] == [1, 2][:len(pings(
+            out["packets"]))] and sync_writes(out["packets"]) == []  # no torque, no move
 
 
 def test_a_calibration_from_another_sensor_source_is_refused(board):
@@ -559,10 +663,10 @@ print(json.dumps({{"calls": machine.CALLS, "first": first, "reset": hw.reset_by_
     else:
         assert calls[0] == ["UART", 1, 115200, 19, 18, [["rxbuf", 1024], ["timeout", 0]]]
         rest = calls[1:]
-    # the Dynamixel UART 2 at the RX-64's 57600 bit/s, the direction pin low; the watchdog
-    # only once started (5000 ms), fed after that
-    assert rest[:4] == [["UART", 2, 57600, 23, 22, []], ["Pin", 4, 1, 0], ["WDT", 5000],
-                        ["feed"]]
+    # the Dynamixel UART 2 at the RX-64's 57600 bit/s, reads not blocking (PING answers), the
+    # direction pin low; the watchdog only once started (5000 ms), fed after that
+    assert rest[:4] == [["UART", 2, 57600, 23, 22, [["timeout", 0]]], ["Pin", 4, 1, 0],
+                        ["WDT", 5000], ["feed"]]
     assert out["reset"] is True and out["again"] is False
     assert out["char_us"] == CHAR_US and out["ids"] == [1, 2] and out["emit"] is True
     assert out["stored"] == {"a": [1, 2.5]}
