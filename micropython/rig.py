@@ -24,6 +24,10 @@ ADDR_TORQUE_ENABLE = dxl.TORQUE_ENABLE[0]  # RX-64 control table, 1 byte
 ADDR_GOAL_POSITION = dxl.GOAL_POSITION[0]  # RX-64 control table, 2 bytes
 ADDR_MOVING_SPEED = dxl.MOVING_SPEED[0]  # RX-64 control table, 2 bytes
 UART_BITS_PER_BYTE = 10  # 8 data bits, 1 start, 1 stop, no parity (RX-64 "Protocol Type")
+# [bytes] the sensor board's receive buffer (our choice): 0.48 s of lines of 11 x 6
+# characters at 120 Hz before SerialSensors counts it as full, so a stock-firmware step
+# (0.18 s with chain) still finds the newest line
+SENSOR_RXBUF_BYTES = 4096
 
 
 class ServoMap:
@@ -169,20 +173,34 @@ class SerialSensors:
     (the sensor board's clock is not locked to ours), then None: the stream is gone. A
     malformed newest line (not w numbers) also gives None. Bytes without a newline
     beyond ``max_line_bytes`` are dropped.
+
+    After a slow step the UART's receive buffer (``rxbuf_bytes``) may have filled: the
+    ESP32's UART driver then keeps the oldest bytes and loses what follows, so those lines
+    are old, and the next bytes may join a cut line to another. A read that finds it
+    within ``max_line_bytes`` of full drops it all, and the first line after (counted in
+    ``overflows``), and counts as a read without a new line.
     """
 
-    def __init__(self, uart, w, max_stale_reads, max_line_bytes=256):
+    def __init__(self, uart, w, max_stale_reads, max_line_bytes=256, rxbuf_bytes=None):
         self.uart = uart
         self.w = w
         self.max_stale_reads = max_stale_reads
         self.max_line_bytes = max_line_bytes
+        self.full_bytes = None if rxbuf_bytes is None else rxbuf_bytes - max_line_bytes
         self.buf = b""
         self.values = None  # the newest line's values, or None
         self.stale = 0  # reads since the newest line arrived
+        self.resync = False  # the next line may be cut: drop it
+        self.overflows = 0  # reads that found the receive buffer (nearly) full
 
     def read(self):
         n = self.uart.any()
-        if n:
+        if n and self.full_bytes is not None and n >= self.full_bytes:
+            self.uart.read(n)
+            self.buf = b""
+            self.resync = True
+            self.overflows += 1
+        elif n:
             chunk = self.uart.read(n)
             if chunk:
                 self.buf += chunk
@@ -191,7 +209,9 @@ class SerialSensors:
             end = self.buf.find(b"\n")
             if end < 0:
                 break
-            newest = self.buf[:end]
+            if not self.resync:
+                newest = self.buf[:end]
+            self.resync = False
             self.buf = self.buf[end + 1:]
         if len(self.buf) > self.max_line_bytes:
             self.buf = b""
@@ -464,8 +484,10 @@ def board(cfg):
             adcs.append(adc)
         sensors = AdcSensors(adcs)
     elif cfg.SENSOR_SOURCE == "serial":
-        sensors = SerialSensors(_uart(machine, cfg.SENSOR_UART, timeout=0, rxbuf=1024),
-                                W_SENSORS, cfg.SENSOR_MAX_STALE_READS)
+        sensors = SerialSensors(_uart(machine, cfg.SENSOR_UART, timeout=0,
+                                      rxbuf=SENSOR_RXBUF_BYTES),
+                                W_SENSORS, cfg.SENSOR_MAX_STALE_READS,
+                                rxbuf_bytes=SENSOR_RXBUF_BYTES)
     else:
         raise ValueError(f"SENSOR_SOURCE {cfg.SENSOR_SOURCE!r}: choose 'adc' or 'serial'")
     bus = DynamixelBus(_uart(machine, cfg.DXL_UART, timeout=0),

@@ -219,6 +219,27 @@ print(json.dumps({"reads": reads, "buffered": len(s.buf),
     assert out["l"] == [0.0, 0.5, 1.0, 1.0, "nan", "nan", 0.0, 0.25, 0.001, 0.999, 1.0]
 
 
+def test_a_full_serial_buffer_is_dropped_with_the_line_after_it(board):
+    """After a slow step the ESP32's UART buffer holds the oldest bytes and lost the rest:
+    its lines are old, and the first line after may be a cut one that still has 11
+    fields (here nines); neither may reach the controller."""
+    out = board(r"""
+import json, rig, fakes
+def line(v):
+    return ",".join([str(v)] * 11).encode() + b"\n"  # 22 bytes
+chunks = [line(7), line(1) * 12, line(9) + b"3,3", b",3,3,3,3,3,3,3,3,3\n", line(1) * 9]
+uart = fakes.FakeSensorUart(chunks)
+s = rig.SerialSensors(uart, 11, 3, max_line_bytes=64, rxbuf_bytes=300)  # full: 236 bytes
+reads = [s.read() for _ in chunks]
+print(json.dumps({"reads": reads, "overflows": s.overflows, "left": len(uart.pending)}))
+""", board_files())
+    ones, threes, sevens = [1.0] * 11, [3.0] * 11, [7.0] * 11
+    # 264 bytes: dropped, the last values held (a read without a new line); the cut line
+    # of nines dropped, the threes after it taken; 198 bytes of ones: in time, the newest
+    assert out["reads"] == [sevens, sevens, sevens, threes, ones]
+    assert out["overflows"] == 1 and out["left"] == 0
+
+
 # ------------------------------------------------------------------------ calibration
 # Servo 2 ends at -45 deg: -50 deg would be a rounding tie (512 - 170.5 ticks).
 CAL_POSES_DEG = ((-70.0, -45.0), (-90.0, -90.0), (40.0, -80.0), (30.0, 45.0), (-70.0, -45.0))
@@ -661,7 +682,7 @@ print(json.dumps({{"calls": machine.CALLS, "first": first, "reset": hw.reset_by_
         assert out["first"] == [4321] * 11
         rest = calls[33:]
     else:
-        assert calls[0] == ["UART", 1, 115200, 19, 18, [["rxbuf", 1024], ["timeout", 0]]]
+        assert calls[0] == ["UART", 1, 115200, 19, 18, [["rxbuf", 4096], ["timeout", 0]]]
         rest = calls[1:]
     # the Dynamixel UART 2 at the RX-64's 57600 bit/s, reads not blocking (PING answers), the
     # direction pin low; the watchdog only once started (5000 ms), fed after that
