@@ -13,7 +13,8 @@ One period of ``App.run``, for sample k of the reference path:
 off; otherwise it loads the model and path, starts the watchdog, calibrates when
 calibration.json is missing, moves to the start pose, tracks the path to its end (the
 path does not wrap around: the servos then hold its last command) and idles feeding the
-watchdog. Before either turns the torque on, every servo must answer a PING.
+watchdog. Before either turns the torque on, every servo must answer a READ of its
+Torque Limit; while the torque is on, they are PINGed (calibration and settling too).
 FAULT_STOP_STEPS faulty steps in a row, OVERRUN_STOP_STEPS periods in a row late by more
 than OVERRUN_STOP_LATE, a servo that reports an error of SERVO_STOP_ERRORS or leaves
 SERVO_STATUS_MISSES PINGs in a row unanswered, or any exception (Ctrl-C too), make a safe
@@ -44,6 +45,7 @@ import sys
 
 import config
 import rig
+from nlsoft import dynamixel as dxl
 from nlsoft import link
 from nlsoft.backend import np
 from nlsoft.controller import Controller, ControllerConfig
@@ -196,6 +198,11 @@ class App:
         self.k = 0  # samples run
         self.overruns = 0  # periods that ended late
         self.misses = [0] * len(cfg.SERVO_IDS)  # PINGs in a row each servo left unanswered
+        unknown = [e for e in cfg.SERVO_STOP_ERRORS if e not in dxl.ERROR_BITS]
+        if unknown or cfg.SERVO_STATUS_MISSES < 1:
+            raise SetupError(f"config: SERVO_STOP_ERRORS {unknown!r} not among "
+                             f"{dxl.ERROR_BITS!r}, or SERVO_STATUS_MISSES "
+                             f"{cfg.SERVO_STATUS_MISSES!r} below 1")
         self.stopped = None  # reason of the safe stop, None while running
 
     # ------------------------------------------------------------------ calibration
@@ -221,6 +228,7 @@ class App:
             for j in range(n_move + n_dwell):
                 a = min(1.0, (j + 1) / n_move)  # ramp fraction
                 hw.bus.goal(self.servo.ticks([p + a * (q - p) for p, q in zip(previous, pose)]))
+                self.watch_servos(reads)  # the corners of the square load the servos most
                 raw = hw.sensors.read()
                 reads += 1
                 if raw is None:
@@ -259,7 +267,8 @@ class App:
         hw.bus.torque(True)  # after speed and goal: the servo's RAM may hold a stale goal
         self.pacer.restart()
         raw = None
-        for _ in range(max(1, round(cfg.START_SETTLE_S * cfg.RATE_HZ))):
+        for j in range(max(1, round(cfg.START_SETTLE_S * cfg.RATE_HZ))):
+            self.watch_servos(j)
             raw = hw.sensors.read()
             hw.watchdog.feed()
             self.pacer.wait()
@@ -293,10 +302,8 @@ class App:
             l = self.l_missing if raw is None else rig.normalise(raw, self.max_raw, self.l)
             u = ctl.step(l, self.path.window(k))  # (m,) [rad]
             hw.bus.goal(self.servo.ticks(u))
-            servo_fault = None
-            if cfg.SERVO_STATUS_EVERY and (k + 1) % cfg.SERVO_STATUS_EVERY == 0:
-                servo_fault = self.servo_status((k + 1) // cfg.SERVO_STATUS_EVERY
-                                                % len(cfg.SERVO_IDS))
+            i = self.due(k)
+            servo_fault = None if i is None else self.servo_status(i)
             hw.watchdog.feed()
             loop_us = clock.ticks_diff(clock.ticks_us(), t0)
             self.k = k + 1
@@ -324,36 +331,53 @@ class App:
         return "end of path"
 
     # ------------------------------------------------------------------ servo status
-    def ping(self, i):
-        """PING servo i (0-based): None without an answer, else the errors of
-        SERVO_STOP_ERRORS its Error byte reports ([]: none)."""
-        cfg = self.cfg
-        status = self.hw.bus.ping(cfg.SERVO_IDS[i], cfg.SERVO_REPLY_TIMEOUT_US)
-        if status is None:
+    def due(self, j):
+        """The servo (0-based) to PING in period j of a phase, or None: one in turn every
+        SERVO_STATUS_EVERY periods, half that away from the telemetry lines (TELEMETRY_EVERY
+        is a multiple of it as shipped), never if SERVO_STATUS_EVERY is 0."""
+        every = self.cfg.SERVO_STATUS_EVERY
+        if not every or (j + 1) % every != every // 2:
             return None
-        return [e for e in status.errors() if e in cfg.SERVO_STOP_ERRORS]
+        return (j + 1) // every % len(self.cfg.SERVO_IDS)
 
     def check_servos(self):
-        """Before the torque goes on: SetupError unless every servo answers a PING
-        without an error of SERVO_STOP_ERRORS (none is PINGed if SERVO_STATUS_EVERY = 0)."""
+        """Before the torque goes on: SetupError unless every servo answers a READ of its
+        Torque Limit, with no error of SERVO_STOP_ERRORS and a limit above 0 (nothing is
+        sent if SERVO_STATUS_EVERY is 0)."""
         cfg = self.cfg
         for i in range(len(cfg.SERVO_IDS) if cfg.SERVO_STATUS_EVERY else 0):
-            errors = self.ping(i)
-            if errors is None:
-                raise SetupError(f"{_servo_name(cfg, i)}: no answer to a PING within "
+            name = _servo_name(cfg, i)
+            status = self.hw.bus.read(cfg.SERVO_IDS[i], dxl.TORQUE_LIMIT,
+                                      cfg.SERVO_REPLY_TIMEOUT_US)
+            if status is None or len(status.params) != dxl.TORQUE_LIMIT[1]:
+                raise SetupError(f"{name}: no answer to a READ within "
                                  f"{cfg.SERVO_REPLY_TIMEOUT_US} us (check its ID, DXL_UART's "
-                                 "baud rate, the RX line and the servo's power; "
-                                 "SERVO_STATUS_EVERY = 0 runs without PINGs)")
+                                 "baud rate, the RX line, the servo's power and its Status "
+                                 "Return Level; SERVO_STATUS_EVERY = 0 runs without status)")
+            errors = _stop_errors(cfg, status)
             if errors:
-                raise SetupError(f"{_servo_name(cfg, i)}: " + " and ".join(errors))
+                raise SetupError(f"{name}: {errors}")
+            if status.value() == 0:
+                raise SetupError(f"{name}: Torque Limit 0, as an alarm shutdown leaves it: "
+                                 "power the servos off and on")
+
+    def watch_servos(self, j):
+        """PING the servo due in period j of calibration or settling: SetupError (so a
+        safe stop, in main) with the reason ``servo_status`` gives."""
+        i = self.due(j)
+        reason = None if i is None else self.servo_status(i)
+        if reason is not None:
+            raise SetupError(reason)
 
     def servo_status(self, i):
-        """PING servo i in the loop: the reason for a safe stop, or None."""
+        """PING servo i (0-based): the reason for a safe stop (an error of
+        SERVO_STOP_ERRORS, or SERVO_STATUS_MISSES PINGs in a row unanswered), or None."""
         cfg = self.cfg
-        errors = self.ping(i)
-        self.misses[i] = self.misses[i] + 1 if errors is None else 0
+        status = self.hw.bus.ping(cfg.SERVO_IDS[i], cfg.SERVO_REPLY_TIMEOUT_US)
+        self.misses[i] = self.misses[i] + 1 if status is None else 0
+        errors = None if status is None else _stop_errors(cfg, status)
         if errors:
-            return f"{_servo_name(cfg, i)}: " + " and ".join(errors)
+            return f"{_servo_name(cfg, i)}: {errors}"
         if self.misses[i] >= cfg.SERVO_STATUS_MISSES:
             return f"{_servo_name(cfg, i)}: no answer to {self.misses[i]} PINGs in a row"
         return None
@@ -423,6 +447,11 @@ def main(cfg, hw, hold_s=None):
 
 def _servo_name(cfg, i):
     return f"servo {i + 1} (ID {cfg.SERVO_IDS[i]})"
+
+
+def _stop_errors(cfg, status):
+    """The errors of SERVO_STOP_ERRORS that ``status`` reports, joined by "and" ("": none)."""
+    return " and ".join(e for e in status.errors() if e in cfg.SERVO_STOP_ERRORS)
 
 
 def _read(storage, name):

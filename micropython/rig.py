@@ -10,7 +10,7 @@ The Dynamixel packets come from ``nlsoft.dynamixel`` (Protocol 1.0, ROBOTIS e-Ma
 docs/protocol.md): SYNC_WRITE to the broadcast ID for every command. A broadcast gets no
 status packet back (same page), so the application PINGs one servo at a time to read its
 Error byte (``DynamixelBus.ping``): a servo that cut its torque on overload or
-overheating says so there. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on,
+overheating says so there; before the torque goes on it READs each servo's Torque Limit. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on,
 0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg
 a tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick,
 0 = the motor's full speed without speed control).
@@ -59,7 +59,7 @@ class ServoMap:
 
 class DynamixelBus:
     """Servos on a half-duplex Dynamixel bus: SYNC_WRITE packets through ``uart``, and
-    PINGs answered on it.
+    PING and READ packets answered on it.
 
     dir_pin high while transmitting (e-Manual "Communication Circuit": DIRECTION485 high
     sends TxD to D+/D-), then, once ``uart.flush()`` returns (all bytes handed to the
@@ -84,32 +84,36 @@ class DynamixelBus:
 
     def ping(self, servo_id, timeout_us):
         """PING servo ``servo_id``: its status packet (dxl.Status, whose Error byte holds
-        the servo's alarms), or None when no valid one from it came within timeout_us of
-        the request's end. What the UART heard before the request (a late reply) and
-        while sending it (a transceiver that echoes) is dropped: the servo answers only
-        after its Return Delay Time (e-Manual, address 5; 0.5 ms from the factory)."""
-        self.drain()
-        self.send(dxl.ping_packet(servo_id))
-        self.drain()
-        decoder = dxl.StreamDecoder()
-        clock = self.clock
-        t0 = clock.ticks_us()
-        while True:
-            n = self.uart.any()
-            if n:
-                for status in decoder.feed(self.uart.read(n)):
-                    if status.servo_id == servo_id:
-                        return status
-            elif clock.ticks_diff(clock.ticks_us(), t0) >= timeout_us:
-                return None
-            else:
-                clock.sleep_us(self.char_us)
+        the servo's alarms), or None (``ask``)."""
+        return self.ask(servo_id, dxl.ping_packet(servo_id), timeout_us)
 
-    def drain(self):
-        """Drop the bytes the UART holds."""
+    def read(self, servo_id, register, timeout_us):
+        """READ ``register`` (address, size) of servo ``servo_id``: its status packet,
+        the value in its parameters (Status.value()), or None (``ask``)."""
+        return self.ask(servo_id, dxl.read_register(servo_id, register), timeout_us)
+
+    def ask(self, servo_id, packet, timeout_us):
+        """Send ``packet`` and wait for the status packet of servo ``servo_id``: None
+        when no valid one came within timeout_us of the request's end. What the UART
+        holds when the request has left (a late answer to an earlier one, or the request
+        itself from a transceiver that echoes) is dropped: the servo answers only after
+        its Return Delay Time (e-Manual, address 5; 0.5 ms from the factory)."""
+        self.send(packet)
         n = self.uart.any()
         if n:
             self.uart.read(n)
+        decoder = dxl.StreamDecoder()
+        clock = self.clock
+        t0 = clock.ticks_us()
+        while clock.ticks_diff(clock.ticks_us(), t0) < timeout_us:  # noise cannot hold it
+            n = self.uart.any()
+            if n:
+                for status in decoder.feed(self.uart.read(n) or b""):
+                    if status.servo_id == servo_id:
+                        return status
+            else:
+                clock.sleep_us(self.char_us)
+        return None
 
     def goal(self, ticks):
         """Goal Position (address 30) of every servo, ticks (m,) [ticks], in one packet."""

@@ -36,6 +36,7 @@ MODEL_NUMBER = (0, 2)  # read only: RX64_MODEL_NUMBER
 TORQUE_ENABLE = (24, 1)  # 0 off, 1 on
 GOAL_POSITION = (30, 2)  # [ticks] 0 .. 1023
 MOVING_SPEED = (32, 2)  # [0.111 rpm] 0 .. 1023; 0 = the motor's full speed, no speed control
+TORQUE_LIMIT = (34, 2)  # 0 .. 1023; Max Torque at power-on, 0 after an alarm shutdown
 PRESENT_POSITION = (36, 2)  # [ticks] 0 .. 1023, read only
 RX64_MODEL_NUMBER = 64  # Model Number's value on an RX-64
 

@@ -76,21 +76,24 @@ class FakePin:
 
 class FakeBusUart:
     """The Dynamixel UART and the servos on it: records writes; keeps the last goal
-    [ticks] per servo id; the servos answer PINGs.
+    [ticks] per servo id; the servos answer PINGs and READs of Torque Limit.
 
-    errors: {servo id: [Error byte of its answer to PING 0, 1, ...]}, the last one
-    repeated, None for no answer; servos not named answer without error. An answer can be
-    read RETURN_DELAY_US plus its own transmission after the PING was written. echo: the
-    transceiver hears what is sent, so every write can be read back at once.
+    errors: {servo id: [Error byte of its answer 0, 1, ...]}, the last one repeated, None
+    for no answer; servos not named answer without error. torque_limit: {servo id:
+    Torque Limit}, 1023 if not named. An answer can be read RETURN_DELAY_US and its own
+    transmission after the request was written (the fake's flush takes no time, as a
+    real one takes the request's). echo: the transceiver hears what is sent, so every
+    write can be read back at once.
     """
 
-    def __init__(self, recorder, clock, errors=None, echo=False):
+    def __init__(self, recorder, clock, errors=None, torque_limit=None, echo=False):
         self.recorder = recorder
         self.clock = clock
         self.goal = {}
         self.errors = errors or {}
+        self.torque_limit = torque_limit or {}
         self.echo = echo
-        self.pings = {}  # PINGs received per servo id
+        self.asked = {}  # PINGs and READs received per servo id
         self.rx = b""
         self.answer = None  # (bytes, tick from which they can be read)
 
@@ -103,14 +106,19 @@ class FakeBusUart:
             for j in range(7, len(data) - 1, 3):
                 self.goal[data[j]] = data[j + 1] + 256 * data[j + 2]
         if data[4] == dxl.INSTR_PING:
-            n = self.pings.get(data[2], 0)
-            self.pings[data[2]] = n + 1
-            errors = self.errors.get(data[2], [0])
-            error = errors[min(n, len(errors) - 1)]
-            if error is not None:
-                answer = dxl.status_packet(data[2], error)
-                us = RETURN_DELAY_US + CHAR_US * (len(data) + len(answer))
-                self.answer = (answer, self.clock.ticks_add(self.clock.now, us))
+            self.reply(data[2], b"")
+        if data[4] == dxl.INSTR_READ and (data[5], data[6]) == dxl.TORQUE_LIMIT:
+            self.reply(data[2], dxl.encode_value(self.torque_limit.get(data[2], 1023), 2))
+
+    def reply(self, servo_id, params):
+        n = self.asked.get(servo_id, 0)
+        self.asked[servo_id] = n + 1
+        errors = self.errors.get(servo_id, [0])
+        error = errors[min(n, len(errors) - 1)]
+        if error is not None:
+            answer = dxl.status_packet(servo_id, error, params)
+            self.answer = (answer, self.clock.ticks_add(
+                self.clock.now, RETURN_DELAY_US + CHAR_US * len(answer)))
 
     def flush(self):
         self.recorder.events.append("flush")

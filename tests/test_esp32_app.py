@@ -91,11 +91,12 @@ def parse(packet):
 
 def sync_writes(packets):
     """[(start address, {servo id: value})] of the SYNC_WRITE packets (little-endian
-    values); the PINGs between them (``pings``) are left out, every other packet fails."""
+    values); the PINGs and READs between them (``asked``) are left out, any other packet
+    fails."""
     out = []
     for p in packets:
         servo_id, instr, params = parse(p)
-        if instr == 0x01 and not params:
+        if instr in (0x01, 0x02):  # PING, READ
             continue
         assert (servo_id, instr) == (0xFE, 0x83), p
         addr, n = params[0], params[1]
@@ -106,9 +107,19 @@ def sync_writes(packets):
     return out
 
 
-def pings(packets):
-    """[(index of the packet, servo id)] of the PINGs (instruction 0x01, no parameters)."""
-    return [(i, parse(p)[0]) for i, p in enumerate(packets) if parse(p)[1:] == (0x01, [])]
+def asked(packets):
+    """[(index of the packet, servo id, "PING" or "READ")] of the requests a servo
+    answers; a READ must be of Torque Limit (address 34, 2 bytes)."""
+    out = []
+    for i, p in enumerate(packets):
+        servo_id, instr, params = parse(p)
+        if instr == 0x01:
+            assert params == [], p
+            out.append((i, servo_id, "PING"))
+        elif instr == 0x02:
+            assert params == [34, 2], p
+            out.append((i, servo_id, "READ"))
+    return out
 
 
 def telemetry(lines):
@@ -365,7 +376,8 @@ reason = app.run()
 rec.dump(reason=reason, overruns=app.overruns, k=app.k, now=clock.now)
 """, board_files(weights, path, [ADC_FULL] * 11))
     assert out["reason"] == "end of path" and out["k"] == LOOP_STEPS
-    assert pings(out["packets"]) == [(0, 1), (1, 2)]  # each servo answered before any move
+    # each servo answered before any move; the first loop PING would be at sample 30
+    assert asked(out["packets"]) == [(0, 1, "READ"), (1, 2, "READ")]
     writes = sync_writes(out["packets"])  # every packet parses, checksums hold
     u0_ticks = {i + 1: math.floor(512 + u * TICKS_PER_RAD + 0.5)
                 for i, u in enumerate(U0_RAD)}
@@ -477,29 +489,35 @@ rec.dump(reason=reason, k=app.k, overruns=app.overruns)
         assert sync_writes(out["packets"])[-1][0] == 30  # still tracking: a goal
 
 
-STATUS_EVERY = 4  # [samples] SERVO_STATUS_EVERY in the servo-status tests
+STATUS_EVERY = 4  # [samples] SERVO_STATUS_EVERY in the servo-status tests: PINGs at
+# samples 2 (servo 1), 6 (servo 2), 10 (1), 14 (2), ... (main.App.due)
 RETURN_DELAY_US = 500  # [us] the fake servos' Return Delay Time, the RX-64's factory value
 # A loop PING: the request's one-character wait, then polls one character apart until the
-# answer (6 bytes out, the delay, 6 bytes back at 57600 bit/s) can be read: 2610 us.
-PING_US = CHAR_US * math.ceil((RETURN_DELAY_US + 12 * CHAR_US) / CHAR_US)
+# answer (the delay and 6 bytes at 57600 bit/s after the write) can be read: 1566 us.
+PING_US = CHAR_US * math.ceil((RETURN_DELAY_US + 6 * CHAR_US) / CHAR_US)
 # Unanswered: the wait, then polls until SERVO_REPLY_TIMEOUT_US (3000) has passed: 3306 us.
 UNANSWERED_PING_US = CHAR_US + CHAR_US * math.ceil(3000 / CHAR_US)
+STATUS_STEPS = 34
 
 
 @pytest.mark.parametrize("errors, echo, stop_k, reason", [
-    # servo 2's PINGs: at start, then samples 4, 12, ...; its third answer says overload
-    ({2: [0, 0, 0x20]}, False, 12, "servo 2 (ID 2): overload"),
-    # servo 1's PINGs at samples 8, 16, 24 go unanswered: SERVO_STATUS_MISSES = 3
-    ({1: [0, None]}, False, 24, "servo 1 (ID 1): no answer to 3 PINGs in a row"),
-    ({1: [0, None, None, 0, None]}, False, None, None),  # an answer resets the count
-    ({1: [0, 0x08 | 0x10]}, False, None, None),  # range, checksum: not SERVO_STOP_ERRORS
-    ({1: [0, 0x24]}, False, 8, "servo 1 (ID 1): overheating and overload"),
+    # Answers 0 and 1 of each servo: the start's READ and the settling's PING (its samples
+    # 2 and 6 of 6); then servo 1's PINGs at loop samples 2, 10, ..., servo 2's at 6, 14, ...
+    ({2: [0, 0, 0, 0x20]}, False, 14, "servo 2 (ID 2): overload"),
+    ({2: [0, 0, 0x01]}, False, 6, "servo 2 (ID 2): input voltage"),
+    ({1: [0, 0, 0, 0x02]}, False, 10, "servo 1 (ID 1): angle limit"),
+    ({1: [0, 0, 0x24]}, False, 2, "servo 1 (ID 1): overheating and overload"),
+    # servo 1's PINGs at samples 2, 10, 18 go unanswered: SERVO_STATUS_MISSES = 3
+    ({1: [0, 0, None]}, False, 18, "servo 1 (ID 1): no answer to 3 PINGs in a row"),
+    # unanswered at 2, 10, answered at 18, unanswered at 26, 34: the answer reset the count
+    ({1: [0, 0, None, None, 0, None]}, False, None, None),
+    ({1: [0, 0, 0x08 | 0x10 | 0x40]}, False, None, None),  # range, checksum, instruction
     # A transceiver that echoes: the PING heard back reads as a status packet from ID 1
     # with Error byte 0x01, "input voltage", unless the bus drops it.
     ({}, True, None, None),
 ])
 def test_servo_status_makes_a_safe_stop(board, errors, echo, stop_k, reason):
-    steps = 26
+    steps = STATUS_STEPS
     counts = twin_sensor_counts(SETTLE_READS + steps)
     settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc", SERVO_STATUS_EVERY=STATUS_EVERY)
     servos = {"errors": errors, "echo": echo}
@@ -518,19 +536,24 @@ rec.dump(reason=reason, k=app.k, stopped=app.stopped)
     assert (out["reason"], out["k"], out["stopped"]) == (
         ("end of path", steps, None) if reason is None else (reason, stop_k, reason))
     packets = out["packets"]
-    assert packets[0] == [0xFF, 0xFF, 0x01, 0x02, 0x01, 0xFB]  # PING ID 1 (e-Manual, Ping)
-    assert packets[1] == [0xFF, 0xFF, 0x02, 0x02, 0x01, 0xFA]
-    loop_pings = [servo for _, servo in pings(packets)[2:]]
-    assert loop_pings == [2, 1] * (k // (2 * STATUS_EVERY)) + [2] * (k // STATUS_EVERY % 2)
+    # READ of Torque Limit from ID 1 and 2: FF FF ID 04 02 22 02 CHKSUM (e-Manual, Read)
+    assert packets[:2] == [[0xFF, 0xFF, 0x01, 0x04, 0x02, 0x22, 0x02, 0xD4],
+                           [0xFF, 0xFF, 0x02, 0x04, 0x02, 0x22, 0x02, 0xD3]]
+    # the settling PINGs servo 1 and 2 at its samples 2 and 6; then the loop's
+    settle, loop = [1, 2], [(j + 1) // STATUS_EVERY % 2 + 1 for j in range(k)
+                         if (j + 1) % STATUS_EVERY == STATUS_EVERY // 2]
+    requests = asked(packets)
+    assert [r[1:] for r in requests[2:]] == [(i, "PING") for i in settle + loop]
+    assert packets[requests[2][0]] == [0xFF, 0xFF, 0x01, 0x02, 0x01, 0xFB]  # e-Manual, Ping
     writes = sync_writes(packets)
     assert writes[2] == (24, {1: 1, 2: 1})  # the torque goes on after both answered
     if reason is not None:
         assert out["lines"][-1] == f"STOP,{stop_k},{reason}"
         assert writes[-1] == (24, {1: 0, 2: 0})  # torque off
-    loop_us, sent = [], {1: 1, 2: 1}  # PINGs each servo had; number 0 at the start
+    loop_us, sent = [], {1: 2, 2: 2}  # answers each servo gave: the READ, a PING
     for j in range(k):
         loop_us.append(WORK_US + CHAR_US)
-        if (j + 1) % STATUS_EVERY == 0:
+        if (j + 1) % STATUS_EVERY == STATUS_EVERY // 2:
             servo = (j + 1) // STATUS_EVERY % 2 + 1
             answers = errors.get(servo, [0])
             answered = answers[min(sent[servo], len(answers) - 1)] is not None
@@ -539,22 +562,24 @@ rec.dump(reason=reason, k=app.k, stopped=app.stopped)
     assert [r["loop_us"] for r in telemetry(out["lines"])] == loop_us
 
 
-@pytest.mark.parametrize("errors, message", [
-    ({2: [None]}, "servo 2 (ID 2): no answer to a PING within 3000 us (check its ID, "
-                  "DXL_UART's baud rate, the RX line and the servo's power; "
-                  "SERVO_STATUS_EVERY = 0 runs without PINGs)"),
-    ({1: [0x04]}, "servo 1 (ID 1): overheating"),
-    ({1: [None]}, None),  # SERVO_STATUS_EVERY = 0: no PING, as for a bus without RX
+@pytest.mark.parametrize("errors, limits, message", [
+    ({2: [None]}, {}, "servo 2 (ID 2): no answer to a READ within 3000 us (check its ID, "
+                      "DXL_UART's baud rate, the RX line, the servo's power and its Status "
+                      "Return Level; SERVO_STATUS_EVERY = 0 runs without status)"),
+    ({1: [0x04]}, {}, "servo 1 (ID 1): overheating"),
+    ({}, {2: 0}, "servo 2 (ID 2): Torque Limit 0, as an alarm shutdown leaves it: power "
+                 "the servos off and on"),
+    ({1: [None]}, {}, None),  # SERVO_STATUS_EVERY = 0: nothing asked, as for a bus without RX
 ])
-def test_the_servos_must_answer_before_the_torque_goes_on(board, errors, message):
+def test_the_servos_must_answer_before_the_torque_goes_on(board, errors, limits, message):
     settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc",
                     SERVO_STATUS_EVERY=60 if message else 0)
+    servos = {"errors": errors, "torque_limit": limits}
     out = board(f"""
 import fakes, main
 cfg = fakes.settings(**{settings!r})
 rec = fakes.Recorder()
-hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={{"errors": {errors!r}}},
-                              rows=[[30000] * 11])
+hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={servos!r}, rows=[[30000] * 11])
 app = main.App(cfg, hw)
 try:
     app.start()
@@ -564,12 +589,67 @@ except main.SetupError as e:
 rec.dump(error=error)
 """, board_files("fc", eight_path("fc", 10), [ADC_FULL] * 11))
     assert out["error"] == message
+    requests = [r[1:] for r in asked(out["packets"])]
     if message is None:
-        assert pings(out["packets"]) == []
-        assert sync_writes(out["packets"])[2] == (24, {1: 1, 2: 1})
-    else:
-        assert [servo for _, servo in pings(out["packets"])] == [1, 2][:len(pings(
-            out["packets"]))] and sync_writes(out["packets"]) == []  # no torque, no move
+        assert requests == [] and sync_writes(out["packets"])[2] == (24, {1: 1, 2: 1})
+    else:  # asked in order up to the servo that failed; nothing moved, no torque
+        assert requests == [(1, "READ"), (2, "READ")][:len(requests)]
+        assert sync_writes(out["packets"]) == []
+
+
+def test_calibration_asks_the_servos_first_and_pings_them_while_it_runs(board):
+    """An overload in the calibration's corners stops it: main's safe stop."""
+    settings = dict(CAL_SETTINGS, SERVO_STATUS_EVERY=STATUS_EVERY)
+    out = board(f"""
+import fakes, main
+cfg = fakes.settings(**{settings!r})
+rec = fakes.Recorder()
+hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={{"errors": {{2: [0, 0, 0x20]}}}},
+                              base=[30000] * 11, gain=[20] * 11)
+try:
+    main.main(cfg, hw)
+    raised = None
+except main.SetupError as e:
+    raised = str(e)
+rec.dump(raised=raised, reads=feed.reads)
+""", board_files("fc", eight_path("fc", 6)))
+    assert out["raised"] == "servo 2 (ID 2): overload"
+    requests = asked(out["packets"])
+    # READs before anything else; PINGs at calibration samples 2 (servo 1), 6 (2), 10 (1),
+    # 14 (2: its second PING, the overload)
+    assert [r[1:] for r in requests] == [(1, "READ"), (2, "READ"), (1, "PING"), (2, "PING"),
+                                         (1, "PING"), (2, "PING")]
+    assert out["reads"] == 13  # the samples before the 14th
+    # MicroPython's repr of an exception ends in ",)"
+    assert out["lines"][-1].startswith("STOP,0,exception: SetupError('servo 2 (ID 2): overload'")
+    assert sync_writes(out["packets"])[-1] == (24, {1: 0, 2: 0})  # torque off
+
+
+def test_servo_status_settings_are_checked(board):
+    out = board(f"""
+import fakes, main
+cfg = fakes.settings(**{dict(FAULT_SETTINGS, SENSOR_SOURCE="adc")!r})
+errors = []
+for name, value in (("SERVO_STOP_ERRORS", ("overlaod",)), ("SERVO_STATUS_MISSES", 0)):
+    keep = getattr(cfg, name)
+    setattr(cfg, name, value)
+    rec = fakes.Recorder()
+    hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), rows=[[30000] * 11])
+    try:
+        main.App(cfg, hw)
+        errors.append(None)
+    except main.SetupError as e:
+        errors.append(str(e))
+    setattr(cfg, name, keep)
+rec.dump(errors=errors)
+""", board_files("fc", eight_path("fc", 10), [ADC_FULL] * 11))
+    bits = ("('input voltage', 'angle limit', 'overheating', 'range', 'checksum', 'overload', "
+            "'instruction')")
+    assert out["errors"] == [
+        f"config: SERVO_STOP_ERRORS ['overlaod'] not among {bits}, or SERVO_STATUS_MISSES 3 "
+        "below 1",
+        f"config: SERVO_STOP_ERRORS [] not among {bits}, or SERVO_STATUS_MISSES 0 below 1"]
+    assert out["packets"] == []
 
 
 def test_a_calibration_from_another_sensor_source_is_refused(board):
