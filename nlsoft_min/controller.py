@@ -280,8 +280,9 @@ class Controller:
 
 
 def _as_array(value, dtype):
-    """``value`` as an array of ``dtype``, or None if it is not numbers (strings, ragged
-    lists, objects): the controller then faults instead of raising."""
+    """``value`` as an array of ``dtype``, or None if it is not numbers (ragged lists,
+    objects, text that is no number): the controller then faults instead of raising.
+    What numpy converts is taken as converted: a bool as 0 or 1, a string "0.5" as 0.5."""
     try:
         return np.array(value, dtype=dtype)
     except Exception:  # whatever an object's __float__ or __len__ raises: a fault
