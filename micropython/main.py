@@ -198,11 +198,16 @@ class App:
         self.k = 0  # samples run
         self.overruns = 0  # periods that ended late
         self.misses = [0] * len(cfg.SERVO_IDS)  # PINGs in a row each servo left unanswered
+        self.pings = 0  # PINGs sent: the next goes to servo pings % len(SERVO_IDS)
         unknown = [e for e in cfg.SERVO_STOP_ERRORS if e not in dxl.ERROR_BITS]
-        if unknown or cfg.SERVO_STATUS_MISSES < 1:
-            raise SetupError(f"config: SERVO_STOP_ERRORS {unknown!r} not among "
-                             f"{dxl.ERROR_BITS!r}, or SERVO_STATUS_MISSES "
-                             f"{cfg.SERVO_STATUS_MISSES!r} below 1")
+        if unknown:
+            raise SetupError(f"config: SERVO_STOP_ERRORS {unknown!r}: not among "
+                             f"{dxl.ERROR_BITS!r}")
+        for name in ("SERVO_STATUS_EVERY", "SERVO_STATUS_MISSES"):
+            value = getattr(cfg, name)
+            if not isinstance(value, int) or value < (name == "SERVO_STATUS_MISSES"):
+                raise SetupError(f"config: {name} {value!r}: need a whole number of at "
+                                 f"least {int(name == 'SERVO_STATUS_MISSES')}")
         self.stopped = None  # reason of the safe stop, None while running
 
     # ------------------------------------------------------------------ calibration
@@ -302,8 +307,7 @@ class App:
             l = self.l_missing if raw is None else rig.normalise(raw, self.max_raw, self.l)
             u = ctl.step(l, self.path.window(k))  # (m,) [rad]
             hw.bus.goal(self.servo.ticks(u))
-            i = self.due(k)
-            servo_fault = None if i is None else self.servo_status(i)
+            servo_fault = self.servo_status(k)
             hw.watchdog.feed()
             loop_us = clock.ticks_diff(clock.ticks_us(), t0)
             self.k = k + 1
@@ -331,15 +335,6 @@ class App:
         return "end of path"
 
     # ------------------------------------------------------------------ servo status
-    def due(self, j):
-        """The servo (0-based) to PING in period j of a phase, or None: one in turn every
-        SERVO_STATUS_EVERY periods, half that away from the telemetry lines (TELEMETRY_EVERY
-        is a multiple of it as shipped), never if SERVO_STATUS_EVERY is 0."""
-        every = self.cfg.SERVO_STATUS_EVERY
-        if not every or (j + 1) % every != every // 2:
-            return None
-        return (j + 1) // every % len(self.cfg.SERVO_IDS)
-
     def check_servos(self):
         """Before the torque goes on: SetupError unless every servo answers a READ of its
         Torque Limit, with no error of SERVO_STOP_ERRORS and a limit above 0 (nothing is
@@ -349,30 +344,36 @@ class App:
             name = _servo_name(cfg, i)
             status = self.hw.bus.read(cfg.SERVO_IDS[i], dxl.TORQUE_LIMIT,
                                       cfg.SERVO_REPLY_TIMEOUT_US)
+            errors = None if status is None else _stop_errors(cfg, status)
+            if errors:
+                raise SetupError(f"{name}: {errors}")
             if status is None or len(status.params) != dxl.TORQUE_LIMIT[1]:
                 raise SetupError(f"{name}: no answer to a READ within "
                                  f"{cfg.SERVO_REPLY_TIMEOUT_US} us (check its ID, DXL_UART's "
                                  "baud rate, the RX line, the servo's power and its Status "
                                  "Return Level; SERVO_STATUS_EVERY = 0 runs without status)")
-            errors = _stop_errors(cfg, status)
-            if errors:
-                raise SetupError(f"{name}: {errors}")
             if status.value() == 0:
                 raise SetupError(f"{name}: Torque Limit 0, as an alarm shutdown leaves it: "
-                                 "power the servos off and on")
+                                 "remove the cause, then power the servos off and on")
 
     def watch_servos(self, j):
-        """PING the servo due in period j of calibration or settling: SetupError (so a
-        safe stop, in main) with the reason ``servo_status`` gives."""
-        i = self.due(j)
-        reason = None if i is None else self.servo_status(i)
+        """``servo_status`` in period j of calibration or settling, a SetupError (so a
+        safe stop, in main) when it gives a reason."""
+        reason = self.servo_status(j)
         if reason is not None:
             raise SetupError(reason)
 
-    def servo_status(self, i):
-        """PING servo i (0-based): the reason for a safe stop (an error of
-        SERVO_STOP_ERRORS, or SERVO_STATUS_MISSES PINGs in a row unanswered), or None."""
+    def servo_status(self, j):
+        """In period j of a phase: PING the next servo in turn every SERVO_STATUS_EVERY
+        periods, half that away from the telemetry lines (TELEMETRY_EVERY is a multiple of
+        it as shipped). Returns the reason for a safe stop (an error of SERVO_STOP_ERRORS,
+        or SERVO_STATUS_MISSES PINGs of one servo in a row unanswered), or None."""
         cfg = self.cfg
+        every = cfg.SERVO_STATUS_EVERY
+        if not every or (j + 1) % every != every // 2:
+            return None
+        i = self.pings % len(cfg.SERVO_IDS)
+        self.pings += 1
         status = self.hw.bus.ping(cfg.SERVO_IDS[i], cfg.SERVO_REPLY_TIMEOUT_US)
         self.misses[i] = self.misses[i] + 1 if status is None else 0
         errors = None if status is None else _stop_errors(cfg, status)

@@ -10,8 +10,8 @@ The Dynamixel packets come from ``nlsoft.dynamixel`` (Protocol 1.0, ROBOTIS e-Ma
 docs/protocol.md): SYNC_WRITE to the broadcast ID for every command. A broadcast gets no
 status packet back (same page), so the application PINGs one servo at a time to read its
 Error byte (``DynamixelBus.ping``): a servo that cut its torque on overload or
-overheating says so there; before the torque goes on it READs each servo's Torque Limit. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on,
-0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg
+overheating says so there; before the torque goes on it READs each servo's Torque
+Limit. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on, 0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg
 a tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick,
 0 = the motor's full speed without speed control).
 """
@@ -28,6 +28,10 @@ UART_BITS_PER_BYTE = 10  # 8 data bits, 1 start, 1 stop, no parity (RX-64 "Proto
 # characters at 120 Hz before SerialSensors counts it as full, so a stock-firmware step
 # (0.18 s with chain) still finds the newest line
 SENSOR_RXBUF_BYTES = 4096
+# Reads that empty the bus UART after a packet: its receive buffer (256 bytes, the
+# MicroPython default), then what the driver moves in from the UART's 128-byte FIFO, with
+# margin
+DRAIN_READS = 4
 
 
 class ServoMap:
@@ -75,12 +79,21 @@ class DynamixelBus:
         self.packets = 0  # packets sent
 
     def send(self, packet):
+        """Write ``packet``, then drop what the UART heard meanwhile: a transceiver that
+        echoes would otherwise fill the receive buffer with every period's packet, and
+        the ESP32's UART driver keeps the oldest bytes and holds back the rest, so a
+        PING's echo could arrive after its drop and read as an answer."""
         self.dir_pin.value(1)
         self.uart.write(packet)
         self.uart.flush()
         self.clock.sleep_us(self.char_us)
         self.dir_pin.value(0)
         self.packets += 1
+        for _ in range(DRAIN_READS):
+            n = self.uart.any()
+            if not n:
+                break
+            self.uart.read(n)
 
     def ping(self, servo_id, timeout_us):
         """PING servo ``servo_id``: its status packet (dxl.Status, whose Error byte holds
@@ -96,12 +109,9 @@ class DynamixelBus:
         """Send ``packet`` and wait for the status packet of servo ``servo_id``: None
         when no valid one came within timeout_us of the request's end. What the UART
         holds when the request has left (a late answer to an earlier one, or the request
-        itself from a transceiver that echoes) is dropped: the servo answers only after
-        its Return Delay Time (e-Manual, address 5; 0.5 ms from the factory)."""
+        itself from a transceiver that echoes) is dropped by ``send``: the servo answers
+        only after its Return Delay Time (e-Manual, address 5; 0.5 ms from the factory)."""
         self.send(packet)
-        n = self.uart.any()
-        if n:
-            self.uart.read(n)
         decoder = dxl.StreamDecoder()
         clock = self.clock
         t0 = clock.ticks_us()
@@ -176,13 +186,13 @@ class SerialSensors:
     new line it returns the previous ones for up to ``max_stale_reads`` reads in a row
     (the sensor board's clock is not locked to ours), then None: the stream is gone. A
     malformed newest line (not w numbers) also gives None. Bytes without a newline
-    beyond ``max_line_bytes`` are dropped.
+    beyond ``max_line_bytes`` are dropped, and the rest of that line with them.
 
     After a slow step the UART's receive buffer (``rxbuf_bytes``) may have filled: the
     ESP32's UART driver then keeps the oldest bytes and loses what follows, so those lines
     are old, and the next bytes may join a cut line to another. A read that finds it
     within ``max_line_bytes`` of full drops it all, and the first line after (counted in
-    ``overflows``), and counts as a read without a new line.
+    ``overflows``), and returns None: the values before it are as old.
     """
 
     def __init__(self, uart, w, max_stale_reads, max_line_bytes=256, rxbuf_bytes=None):
@@ -203,6 +213,7 @@ class SerialSensors:
             self.uart.read(n)
             self.buf = b""
             self.resync = True
+            self.values = None  # the last values are a buffer old
             self.overflows += 1
         elif n:
             chunk = self.uart.read(n)
@@ -217,8 +228,9 @@ class SerialSensors:
                 newest = self.buf[:end]
             self.resync = False
             self.buf = self.buf[end + 1:]
-        if len(self.buf) > self.max_line_bytes:
+        if len(self.buf) > self.max_line_bytes:  # no line: its tail ends the next one
             self.buf = b""
+            self.resync = True
         if newest is not None:
             self.values = self._parse(newest)
             self.stale = 0

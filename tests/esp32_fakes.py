@@ -17,6 +17,8 @@ TICKS_PERIOD = 1 << 30  # MicroPython's time.ticks_us wraps at 2**30 on the ESP3
 TICKS_HALF = TICKS_PERIOD // 2
 RETURN_DELAY_US = 500  # [us] an RX-64's Return Delay Time from the factory (e-Manual)
 CHAR_US = 174  # [us] one 10-bit character at config.DXL_UART's 57600 bit/s, rounded up
+RXBUF_BYTES = 256  # the bus UART's receive buffer: MicroPython's default (rig.board)
+FIFO_BYTES = 128  # the ESP32 UART's hardware receive FIFO
 
 
 class Recorder:
@@ -83,25 +85,31 @@ class FakeBusUart:
     Torque Limit}, 1023 if not named. An answer can be read RETURN_DELAY_US and its own
     transmission after the request was written (the fake's flush takes no time, as a
     real one takes the request's). echo: the transceiver hears what is sent, so every
-    write can be read back at once.
+    write can be read back at once. stray: servo id whose answer (overload) comes first,
+    before the asked servo's. As the ESP32's UART driver, the receive buffer keeps the
+    oldest RXBUF_BYTES and the UART's FIFO the next FIFO_BYTES, which move in as reads
+    make room; later bytes are lost.
     """
 
-    def __init__(self, recorder, clock, errors=None, torque_limit=None, echo=False):
+    def __init__(self, recorder, clock, errors=None, torque_limit=None, echo=False,
+                 stray=None):
         self.recorder = recorder
         self.clock = clock
         self.goal = {}
         self.errors = errors or {}
         self.torque_limit = torque_limit or {}
         self.echo = echo
+        self.stray = stray
         self.asked = {}  # PINGs and READs received per servo id
-        self.rx = b""
+        self.rx = b""  # the receive buffer
+        self.fifo = b""
         self.answer = None  # (bytes, tick from which they can be read)
 
     def write(self, data):
         self.recorder.events.append("write")
         self.recorder.packets.append(list(data))
         if self.echo:
-            self.rx += bytes(data)
+            self.arrive(bytes(data))
         if data[4] == dxl.INSTR_SYNC_WRITE and data[5] == rig.ADDR_GOAL_POSITION:
             for j in range(7, len(data) - 1, 3):
                 self.goal[data[j]] = data[j + 1] + 256 * data[j + 2]
@@ -117,8 +125,10 @@ class FakeBusUart:
         error = errors[min(n, len(errors) - 1)]
         if error is not None:
             answer = dxl.status_packet(servo_id, error, params)
-            self.answer = (answer, self.clock.ticks_add(
-                self.clock.now, RETURN_DELAY_US + CHAR_US * len(answer)))
+            ready = self.clock.ticks_add(self.clock.now, RETURN_DELAY_US + CHAR_US * len(answer))
+            if self.stray is not None:  # in the same time: the fake's timing is the asked's
+                answer = dxl.status_packet(self.stray, 0x20, params) + answer  # overload
+            self.answer = (answer, ready)
 
     def flush(self):
         self.recorder.events.append("flush")
@@ -126,12 +136,19 @@ class FakeBusUart:
     def any(self):
         if self.answer is not None and self.clock.ticks_diff(self.clock.now,
                                                              self.answer[1]) >= 0:
-            self.rx += self.answer[0]
+            self.arrive(self.answer[0])
             self.answer = None
         return len(self.rx)
 
+    def arrive(self, data):
+        room = RXBUF_BYTES - len(self.rx)
+        self.rx += data[:room]
+        self.fifo = (self.fifo + data[room:])[:FIFO_BYTES]
+
     def read(self, n):
         out, self.rx = self.rx[:n], self.rx[n:]
+        fifo, self.fifo = self.fifo, b""
+        self.arrive(fifo)
         return out or None
 
 

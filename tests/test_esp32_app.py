@@ -207,8 +207,8 @@ def test_serial_lines_and_normalisation(board):
 import json, math, rig, fakes
 line = ",".join(str(10 * i) for i in range(1, 12))
 chunks = [line.encode() + b"\r\n", b"", b"1,2,3", b",4,5,6,7,8,9,10,11\n" + line.encode() + b"\n",
-          b"", b"", b"", b"1,2,x,4,5,6,7,8,9,10,11\n", b"1,2\n", b"9" * 300, b"",
-          b"nan,1,1,1,1,1,1,1,1,1,1\n"]
+          b"", b"", b"", b"1,2,x,4,5,6,7,8,9,10,11\n", b"1,2\n", b"9" * 300,
+          b",9,9,9,9,9,9,9,9,9,9\n", b"nan,1,1,1,1,1,1,1,1,1,1\n"]
 s = rig.SerialSensors(fakes.FakeSensorUart(chunks), 11, 2)
 reads = []
 for _ in range(len(chunks) + 3):
@@ -221,8 +221,9 @@ print(json.dumps({"reads": reads, "buffered": len(s.buf),
 """, board_files())
     tens = [10.0 * i for i in range(1, 12)]
     # fresh line; one stale read kept; the newest of two lines wins; stale 1, 2 kept, the
-    # third gone; malformed (x), short (2 fields); 300 bytes without newline dropped; a
-    # NaN channel passed on (the controller rejects it); then the stream is gone.
+    # third gone; malformed (x), short (2 fields); 300 bytes without newline dropped, and
+    # the rest of that line although it ends in 11 fields; a NaN channel passed on (the
+    # controller rejects it); then the stream is gone.
     assert out["reads"] == [tens, tens, tens, tens, tens, tens, None, None, None, None,
                             None, ["nan"] + [1.0] * 10, ["nan"] + [1.0] * 10,
                             ["nan"] + [1.0] * 10, None]
@@ -238,16 +239,16 @@ def test_a_full_serial_buffer_is_dropped_with_the_line_after_it(board):
 import json, rig, fakes
 def line(v):
     return ",".join([str(v)] * 11).encode() + b"\n"  # 22 bytes
-chunks = [line(7), line(1) * 12, line(9) + b"3,3", b",3,3,3,3,3,3,3,3,3\n", line(1) * 9]
+chunks = [line(7), line(1) * 10, line(9) + b"3,3", b",3,3,3,3,3,3,3,3,3\n", line(1) * 9]
 uart = fakes.FakeSensorUart(chunks)
-s = rig.SerialSensors(uart, 11, 3, max_line_bytes=64, rxbuf_bytes=300)  # full: 236 bytes
+s = rig.SerialSensors(uart, 11, 3, max_line_bytes=80, rxbuf_bytes=300)  # full: 220 bytes
 reads = [s.read() for _ in chunks]
 print(json.dumps({"reads": reads, "overflows": s.overflows, "left": len(uart.pending)}))
 """, board_files())
     ones, threes, sevens = [1.0] * 11, [3.0] * 11, [7.0] * 11
-    # 264 bytes: dropped, the last values held (a read without a new line); the cut line
+    # 220 bytes, full: dropped, and the sevens before them are as old: None; the cut line
     # of nines dropped, the threes after it taken; 198 bytes of ones: in time, the newest
-    assert out["reads"] == [sevens, sevens, sevens, threes, ones]
+    assert out["reads"] == [sevens, None, None, threes, ones]
     assert out["overflows"] == 1 and out["left"] == 0
 
 
@@ -562,13 +563,36 @@ rec.dump(reason=reason, k=app.k, stopped=app.stopped)
     assert [r["loop_us"] for r in telemetry(out["lines"])] == loop_us
 
 
+@pytest.mark.parametrize("servos", [{"echo": True}, {"stray": 3}])
+def test_an_echo_or_another_servos_answer_is_not_the_answer(board, servos):
+    """With 40 samples between PINGs the echoes of 19 goal packets (266 bytes) overflow
+    the bus UART's 256-byte buffer unless every packet's echo is dropped, and the PING's
+    echo then arrives after its drop (an "input voltage" answer from ID 1); an overload
+    answer from servo 3 is not servo 1's or 2's."""
+    steps = STATUS_STEPS
+    counts = twin_sensor_counts(SETTLE_READS + steps)
+    settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc", SERVO_STATUS_EVERY=40)
+    out = board(f"""
+import fakes, main
+cfg = fakes.settings(**{settings!r})
+rec = fakes.Recorder()
+hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={servos!r}, rows={counts!r})
+app = main.App(cfg, hw)
+app.start()
+reason = app.run()
+rec.dump(reason=reason, k=app.k)
+""", board_files("fc", eight_path("fc", steps + 1), [ADC_FULL] * 11))
+    assert (out["reason"], out["k"]) == ("end of path", steps)
+    assert [r[1:] for r in asked(out["packets"])] == [(1, "READ"), (2, "READ"), (1, "PING")]
+
+
 @pytest.mark.parametrize("errors, limits, message", [
     ({2: [None]}, {}, "servo 2 (ID 2): no answer to a READ within 3000 us (check its ID, "
                       "DXL_UART's baud rate, the RX line, the servo's power and its Status "
                       "Return Level; SERVO_STATUS_EVERY = 0 runs without status)"),
     ({1: [0x04]}, {}, "servo 1 (ID 1): overheating"),
-    ({}, {2: 0}, "servo 2 (ID 2): Torque Limit 0, as an alarm shutdown leaves it: power "
-                 "the servos off and on"),
+    ({}, {2: 0}, "servo 2 (ID 2): Torque Limit 0, as an alarm shutdown leaves it: remove "
+                 "the cause, then power the servos off and on"),
     ({1: [None]}, {}, None),  # SERVO_STATUS_EVERY = 0: nothing asked, as for a bus without RX
 ])
 def test_the_servos_must_answer_before_the_torque_goes_on(board, errors, limits, message):
@@ -599,7 +623,7 @@ rec.dump(error=error)
 
 def test_calibration_asks_the_servos_first_and_pings_them_while_it_runs(board):
     """An overload in the calibration's corners stops it: main's safe stop."""
-    settings = dict(CAL_SETTINGS, SERVO_STATUS_EVERY=STATUS_EVERY)
+    settings = dict(CAL_SETTINGS, SERVO_STATUS_EVERY=24)
     out = board(f"""
 import fakes, main
 cfg = fakes.settings(**{settings!r})
@@ -615,11 +639,11 @@ rec.dump(raised=raised, reads=feed.reads)
 """, board_files("fc", eight_path("fc", 6)))
     assert out["raised"] == "servo 2 (ID 2): overload"
     requests = asked(out["packets"])
-    # READs before anything else; PINGs at calibration samples 2 (servo 1), 6 (2), 10 (1),
-    # 14 (2: its second PING, the overload)
+    # READs before anything else; PINGs at calibration samples 12 (servo 1), 36 (2), 60
+    # (1) and 84 (2: its second PING, the overload), 18 samples a pose: across the poses
     assert [r[1:] for r in requests] == [(1, "READ"), (2, "READ"), (1, "PING"), (2, "PING"),
                                          (1, "PING"), (2, "PING")]
-    assert out["reads"] == 13  # the samples before the 14th
+    assert out["reads"] == 83  # the samples before the 84th
     # MicroPython's repr of an exception ends in ",)"
     assert out["lines"][-1].startswith("STOP,0,exception: SetupError('servo 2 (ID 2): overload'")
     assert sync_writes(out["packets"])[-1] == (24, {1: 0, 2: 0})  # torque off
@@ -630,7 +654,8 @@ def test_servo_status_settings_are_checked(board):
 import fakes, main
 cfg = fakes.settings(**{dict(FAULT_SETTINGS, SENSOR_SOURCE="adc")!r})
 errors = []
-for name, value in (("SERVO_STOP_ERRORS", ("overlaod",)), ("SERVO_STATUS_MISSES", 0)):
+for name, value in (("SERVO_STOP_ERRORS", ("overlaod",)), ("SERVO_STATUS_MISSES", 0),
+                    ("SERVO_STATUS_EVERY", -1), ("SERVO_STATUS_EVERY", 0.5)):
     keep = getattr(cfg, name)
     setattr(cfg, name, value)
     rec = fakes.Recorder()
@@ -646,9 +671,10 @@ rec.dump(errors=errors)
     bits = ("('input voltage', 'angle limit', 'overheating', 'range', 'checksum', 'overload', "
             "'instruction')")
     assert out["errors"] == [
-        f"config: SERVO_STOP_ERRORS ['overlaod'] not among {bits}, or SERVO_STATUS_MISSES 3 "
-        "below 1",
-        f"config: SERVO_STOP_ERRORS [] not among {bits}, or SERVO_STATUS_MISSES 0 below 1"]
+        f"config: SERVO_STOP_ERRORS ['overlaod']: not among {bits}",
+        "config: SERVO_STATUS_MISSES 0: need a whole number of at least 1",
+        "config: SERVO_STATUS_EVERY -1: need a whole number of at least 0",
+        "config: SERVO_STATUS_EVERY 0.5: need a whole number of at least 0"]
     assert out["packets"] == []
 
 
@@ -752,7 +778,8 @@ again = rig.board(config).reset_by_watchdog
 hw.storage.write_json("x.json", {{"a": [1, 2.5]}})
 print(json.dumps({{"calls": machine.CALLS, "first": first, "reset": hw.reset_by_watchdog,
                   "again": again, "char_us": hw.bus.char_us, "ids": list(hw.bus.servo_ids),
-                  "stored": hw.storage.read_json("x.json"), "emit": hw.emit is print}}))
+                  "stored": hw.storage.read_json("x.json"), "emit": hw.emit is print,
+                  "full": getattr(hw.sensors, "full_bytes", None)}}))
 """, dict(board_files(), **{"/board/machine.py": FAKE_MACHINE}))
     calls = out["calls"]
     if source == "adc":
@@ -763,6 +790,7 @@ print(json.dumps({{"calls": machine.CALLS, "first": first, "reset": hw.reset_by_
         rest = calls[33:]
     else:
         assert calls[0] == ["UART", 1, 115200, 19, 18, [["rxbuf", 4096], ["timeout", 0]]]
+        assert out["full"] == 4096 - 256  # the overflow rule knows the buffer's size
         rest = calls[1:]
     # the Dynamixel UART 2 at the RX-64's 57600 bit/s, reads not blocking (PING answers), the
     # direction pin low; the watchdog only once started (5000 ms), fed after that
