@@ -11,9 +11,10 @@ docs/protocol.md): SYNC_WRITE to the broadcast ID for every command. A broadcast
 status packet back (same page), so the application PINGs one servo at a time to read its
 Error byte (``DynamixelBus.ping``): a servo that cut its torque on overload or
 overheating says so there; before the torque goes on it READs each servo's Torque
-Limit. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on, 0 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg
-a tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick,
-0 = the motor's full speed without speed control).
+Limit. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on, 0
+off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg a
+tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick, 0
+= the motor's full speed without speed control).
 """
 
 import math
