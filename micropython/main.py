@@ -203,11 +203,11 @@ class App:
         if unknown:
             raise SetupError(f"config: SERVO_STOP_ERRORS {unknown!r}: not among "
                              f"{dxl.ERROR_BITS!r}")
-        for name in ("SERVO_STATUS_EVERY", "SERVO_STATUS_MISSES"):
+        for name, least in (("SERVO_STATUS_EVERY", 0), ("SERVO_STATUS_MISSES", 1)):
             value = getattr(cfg, name)
-            if not isinstance(value, int) or value < (name == "SERVO_STATUS_MISSES"):
+            if not isinstance(value, int) or value < least:
                 raise SetupError(f"config: {name} {value!r}: need a whole number of at "
-                                 f"least {int(name == 'SERVO_STATUS_MISSES')}")
+                                 f"least {least}")
         self.stopped = None  # reason of the safe stop, None while running
 
     # ------------------------------------------------------------------ calibration

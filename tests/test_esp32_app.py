@@ -501,6 +501,24 @@ UNANSWERED_PING_US = CHAR_US + CHAR_US * math.ceil(3000 / CHAR_US)
 STATUS_STEPS = 34
 
 
+def servo_status_run(board, every, servos):
+    """STATUS_STEPS loop samples (after the start and its settling) with SERVO_STATUS_EVERY
+    = every on fake servos FakeBusUart(**servos), every sensor read costing WORK_US."""
+    counts = twin_sensor_counts(SETTLE_READS + STATUS_STEPS)
+    settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc", SERVO_STATUS_EVERY=every)
+    return board(f"""
+import fakes, main
+cfg = fakes.settings(**{settings!r})
+rec = fakes.Recorder()
+hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={servos!r}, rows={counts!r},
+                              work_us={WORK_US})
+app = main.App(cfg, hw)
+app.start()
+reason = app.run()
+rec.dump(reason=reason, k=app.k, stopped=app.stopped)
+""", board_files("fc", eight_path("fc", STATUS_STEPS + 1), [ADC_FULL] * 11))
+
+
 @pytest.mark.parametrize("errors, echo, stop_k, reason", [
     # Answers 0 and 1 of each servo: the start's READ and the settling's PING (its samples
     # 2 and 6 of 6); then servo 1's PINGs at loop samples 2, 10, ..., servo 2's at 6, 14, ...
@@ -519,20 +537,7 @@ STATUS_STEPS = 34
 ])
 def test_servo_status_makes_a_safe_stop(board, errors, echo, stop_k, reason):
     steps = STATUS_STEPS
-    counts = twin_sensor_counts(SETTLE_READS + steps)
-    settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc", SERVO_STATUS_EVERY=STATUS_EVERY)
-    servos = {"errors": errors, "echo": echo}
-    out = board(f"""
-import fakes, main
-cfg = fakes.settings(**{settings!r})
-rec = fakes.Recorder()
-hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={servos!r}, rows={counts!r},
-                              work_us={WORK_US})
-app = main.App(cfg, hw)
-app.start()
-reason = app.run()
-rec.dump(reason=reason, k=app.k, stopped=app.stopped)
-""", board_files("fc", eight_path("fc", steps + 1), [ADC_FULL] * 11))
+    out = servo_status_run(board, STATUS_EVERY, {"errors": errors, "echo": echo})
     k = steps if stop_k is None else stop_k
     assert (out["reason"], out["k"], out["stopped"]) == (
         ("end of path", steps, None) if reason is None else (reason, stop_k, reason))
@@ -569,20 +574,8 @@ def test_an_echo_or_another_servos_answer_is_not_the_answer(board, servos):
     the bus UART's 256-byte buffer unless every packet's echo is dropped, and the PING's
     echo then arrives after its drop (an "input voltage" answer from ID 1); an overload
     answer from servo 3 is not servo 1's or 2's."""
-    steps = STATUS_STEPS
-    counts = twin_sensor_counts(SETTLE_READS + steps)
-    settings = dict(FAULT_SETTINGS, SENSOR_SOURCE="adc", SERVO_STATUS_EVERY=40)
-    out = board(f"""
-import fakes, main
-cfg = fakes.settings(**{settings!r})
-rec = fakes.Recorder()
-hw, feed = fakes.adc_hardware(rec, fakes.FakeClock(0), servos={servos!r}, rows={counts!r})
-app = main.App(cfg, hw)
-app.start()
-reason = app.run()
-rec.dump(reason=reason, k=app.k)
-""", board_files("fc", eight_path("fc", steps + 1), [ADC_FULL] * 11))
-    assert (out["reason"], out["k"]) == ("end of path", steps)
+    out = servo_status_run(board, 40, servos)
+    assert (out["reason"], out["k"]) == ("end of path", STATUS_STEPS)
     assert [r[1:] for r in asked(out["packets"])] == [(1, "READ"), (2, "READ"), (1, "PING")]
 
 
