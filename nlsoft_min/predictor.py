@@ -32,26 +32,35 @@ def control_index(j: int, k: int, Nc: int) -> int:
     return i  # -1 -> u_past[0] = u_{k-1}, -2 -> u_past[1], ...
 
 
-def horizon_inputs(model, U, u_past, y_past, l, j: int, Y_hat, Nc: int):
-    """x_j (B, p): the inputs of call j for each of the B candidates U (B, Nc*m)."""
+def first_inputs(model, U, u_past, y_past, l):
+    """x_0 (B, p), the inputs of call 0 for each of the B candidates U (B, Nc*m): tau_0 =
+    (U_0, u_{k-1}, ...), alpha_0 = (y_hat_k, y_hat_{k-1}, ...), both from the queues."""
     m, n = M_INPUTS, N_OUTPUTS
-    B = U.shape[0]
-    x = np.zeros((B, model.p), dtype=model.dtype)  # (B, p)
-    for k in range(model.n_d):  # tau slot k holds u_{k+j-k}
-        c = control_index(j, k, Nc)
-        if c >= 0:
-            x[:, m * k:m * (k + 1)] = U[:, m * c:m * (c + 1)]
-        else:
-            x[:, m * k:m * (k + 1)] = u_past[-1 - c]
     a0 = model.n_d * m
-    for k in range(model.d_d):  # alpha slot k holds y_hat_{k+j-k}
-        i = j - k
-        if i >= 1:
-            x[:, a0 + n * k:a0 + n * (k + 1)] = Y_hat[:, n * (i - 1):n * i]
-        else:
-            x[:, a0 + n * k:a0 + n * (k + 1)] = y_past[-i]
+    x = np.zeros((U.shape[0], model.p), dtype=model.dtype)  # (B, p)
+    x[:, :m] = U[:, :m]
+    if model.n_d > 1:
+        x[:, m:a0] = u_past.reshape((u_past.shape[0] * m,))[:a0 - m]
+    x[:, a0:a0 + model.d_d * n] = y_past.reshape((model.d_d * n,))
     x[:, a0 + model.d_d * n:] = l  # held: the controller has no newer sensors
     return x
+
+
+def next_inputs(model, x, U, Y_hat, j: int, Nc: int):
+    """x_j (B, p) from x_{j-1} (B, p), j >= 1: tau shifts by one slot and u_{k+j} enters
+    (U_j, or U_{Nc-1} for j >= Nc); alpha shifts by one slot and y_hat_{k+j}, the
+    prediction of call j-1 (row block j-1 of Y_hat (B, N*n)), enters; l is held."""
+    m, n = M_INPUTS, N_OUTPUTS
+    a0 = model.n_d * m
+    c = control_index(j, 0, Nc)
+    x_next = x.copy()  # (B, p)
+    if model.n_d > 1:
+        x_next[:, m:a0] = x[:, :a0 - m]
+    x_next[:, :m] = U[:, m * c:m * (c + 1)]
+    if model.d_d > 1:
+        x_next[:, a0 + n:a0 + model.d_d * n] = x[:, a0:a0 + (model.d_d - 1) * n]
+    x_next[:, a0:a0 + n] = Y_hat[:, n * (j - 1):n * j]
+    return x_next
 
 
 def predict_horizon(model, U, u_past, y_past, l, N: int, Nc: int):
@@ -63,11 +72,11 @@ def predict_horizon(model, U, u_past, y_past, l, N: int, Nc: int):
     """
     B = U.shape[0]
     Y_hat = np.zeros((B, N * N_OUTPUTS), dtype=model.dtype)  # (B, N*n)
-    X = []
+    X = [first_inputs(model, U, u_past, y_past, l)]
     for j in range(N):
-        x = horizon_inputs(model, U, u_past, y_past, l, j, Y_hat, Nc)
-        Y_hat[:, N_OUTPUTS * j:N_OUTPUTS * (j + 1)] = model.step(x)[0]  # h
-        X.append(x)
+        if j >= 1:
+            X.append(next_inputs(model, X[j - 1], U, Y_hat, j, Nc))
+        Y_hat[:, N_OUTPUTS * j:N_OUTPUTS * (j + 1)] = model.step(X[j])[0]  # h
     return Y_hat, X
 
 

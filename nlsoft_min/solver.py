@@ -33,14 +33,17 @@ TRUST_DAMPING = (2.0, 1e2)  # extra damped candidates, in units of gershgorin(H)
 STEP_BLEND = 1.0
 
 
-def cholesky_solve(A, g):
-    """Solve A x = g for symmetric A (C, C) by Cholesky, A = L L^T; None if A is not
-    positive definite (a pivot <= 0 or not finite)."""
+def cholesky_solve(A, g, shift=0.0):
+    """Solve (A + shift I) x = g for symmetric A (C, C) by Cholesky, A + shift I = L L^T;
+    None if that is not positive definite (a pivot <= 0 or not finite). The shift (the
+    Levenberg damping) goes onto the diagonal as it is read: no (C, C) copy of A."""
     C = A.shape[0]
     L = np.zeros((C, C), dtype=A.dtype)
     for i in range(C):
         for j in range(i + 1):
             acc = A[i, j]
+            if i == j:
+                acc = acc + shift
             for k in range(j):
                 acc -= L[i, k] * L[j, k]
             if i == j:
@@ -73,13 +76,15 @@ def gershgorin(H) -> float:
     return max(float(np.max(np.sum(np.abs(H), axis=1))), 1e-12)
 
 
-def newton_direction(H, g):
+def newton_direction(H, g, scale=None):
     """Delta U = -(H + mu I)^-1 g with the least damping mu that makes H + mu I positive
-    definite; None if none does (H not finite)."""
-    C = H.shape[0]
-    scale = gershgorin(H)  # H + 1e2 scale I is positive definite
+    definite; None if none does (H not finite). ``scale`` is gershgorin(H), computed
+    here unless given."""
+    if scale is None:
+        scale = gershgorin(H)  # H + 1e2 scale I is positive definite
+    minus_g = -g
     for mu in MU_LADDER:
-        step = cholesky_solve(H + mu * scale * np.eye(C, dtype=H.dtype), -g)
+        step = cholesky_solve(H, minus_g, mu * scale)
         if step is not None:
             return step
     return None
@@ -103,13 +108,14 @@ def newton_iteration(U, J, g, H, evaluate, lo, hi):
     threshold would jump by a whole step when round-off crosses it (float32 on a board).
     Returns (U_new, J_new, index in aux of the accepted candidate or -1 if U was kept, aux).
     """
-    step = newton_direction(H, g)
+    scale = gershgorin(H)
+    step = newton_direction(H, g, scale)
     if step is None:
         return U, J, -1, None
-    C, scale = H.shape[0], gershgorin(H)
+    C, minus_g = H.shape[0], -g
     steps = [a * step for a in ALPHAS]
     for mu in TRUST_DAMPING:
-        damped = cholesky_solve(H + mu * scale * np.eye(C, dtype=H.dtype), -g)
+        damped = cholesky_solve(H, minus_g, mu * scale)
         if damped is not None:
             steps.append(damped)
     candidates = np.zeros((len(steps), C), dtype=U.dtype)  # (B, C)

@@ -66,9 +66,10 @@ def backprop_jacobians(model, X):
     ones = np.ones((n, 1), dtype=model.dtype)  # (n, 1)
     rows = np.zeros((N * n, p), dtype=model.dtype)  # (N*n, p), each x_j n times
     seed = np.zeros((N * n, n), dtype=model.dtype)  # (N*n, n): unit output a times y_scale
+    unit = np.diag(model.y_scale)  # (n, n)
     for j in range(N):
         rows[n * j:n * (j + 1)] = np.dot(ones, X[j])
-        seed[n * j:n * (j + 1)] = np.diag(model.y_scale)
+        seed[n * j:n * (j + 1)] = unit
     _, _, caches = model.forward_normalised(model.normalise(rows))
     dx_n, _, _ = model.backward_normalised(seed, caches, need_grads=False)
     dx = dx_n / model.x_scale  # (N*n, p) raw-input Jacobian rows
