@@ -71,16 +71,16 @@ CONTROL_MOVING_SPEED = 0  # [0.111 rpm] 0 = full speed, no speed control (e-Manu
 START_SETTLE_S = 2.0  # [s] at the start pose before the loop (the twin's runs settle 1 s)
 
 # ------------------------------------------------------------------------ servo status
-# Commands go out as SYNC_WRITE broadcasts, which no servo answers; a PING or READ is
-# answered with the servo's Error byte (e-Manual, Status Packet), which needs the bus's RX
-# line (docs/esp32.md, "Servo status"). Before the torque goes on every servo must answer a
-# READ of its Torque Limit; while it is on, one servo in turn is PINGed every
-# SERVO_STATUS_EVERY samples.
+# Commands go out as SYNC_WRITE broadcasts, which no servo answers; a READ is answered with
+# the servo's Error byte (e-Manual, Status Packet) and the value read, which needs the bus's
+# RX line (docs/esp32.md, "Servo status"). Every servo must answer a READ of its Torque
+# Limit before the torque goes on, and while it is on one servo in turn is asked again
+# every SERVO_STATUS_EVERY samples (an alarm shutdown sets the limit to 0).
 SERVO_STATUS_EVERY = 60  # [samples] 0.5 s at 120 Hz (our choice); 0: never ask (no RX wired)
 # [us] from the end of the request to its whole answer: the RX-64's Return Delay Time (0.5
 # ms from the factory, e-Manual address 5) and 8 bytes at 57600 bit/s (1.4 ms), with margin
 SERVO_REPLY_TIMEOUT_US = 3000
-SERVO_STATUS_MISSES = 3  # [PINGs] of one servo in a row without an answer before a safe stop
+SERVO_STATUS_MISSES = 3  # [READs] of one servo in a row without an answer before a safe stop
 # Error bits (nlsoft.dynamixel.ERROR_BITS) that make a safe stop (our choice): overheating
 # and overload, on which the RX-64 cuts its own torque (factory Alarm Shutdown, e-Manual
 # address 18), a supply outside its voltage limits, and an angle-limit error: a goal it does

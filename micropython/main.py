@@ -6,7 +6,7 @@ One period of ``App.run``, for sample k of the reference path:
     l = normalise(raw, max_raw)              calibration maxima, clipped to [0, 1]
     u = ctl.step(l, y_ref(k+1 .. k+N))       nlsoft.controller: u_k (2,) [rad]
     bus.goal(servo.ticks(u))                 Dynamixel SYNC_WRITE to Goal Position
-    bus.ping(id) every SERVO_STATUS_EVERY    one servo in turn: its Error byte
+    bus.read(id, TORQUE_LIMIT) every SERVO_STATUS_EVERY   one servo in turn: Error byte, limit
     watchdog.feed(); telemetry every TELEMETRY_EVERY samples; sleep to the next period
 
 ``main`` is the board's whole sequence: after a watchdog reset it only turns the torque
@@ -14,10 +14,11 @@ off; otherwise it loads the model and path, starts the watchdog, calibrates when
 calibration.json is missing, moves to the start pose, tracks the path to its end (the
 path does not wrap around: the servos then hold its last command) and idles feeding the
 watchdog. Before either turns the torque on, every servo must answer a READ of its
-Torque Limit; while the torque is on, they are PINGed (calibration and settling too).
+Torque Limit; while the torque is on, they are asked again in turn (calibration and
+settling too).
 FAULT_STOP_STEPS faulty steps in a row, OVERRUN_STOP_STEPS periods in a row late by more
-than OVERRUN_STOP_LATE, a servo that reports an error of SERVO_STOP_ERRORS or leaves
-SERVO_STATUS_MISSES PINGs in a row unanswered, or any exception (Ctrl-C too), make a safe
+than OVERRUN_STOP_LATE, a servo that reports an error of SERVO_STOP_ERRORS or a Torque
+Limit of 0 or leaves SERVO_STATUS_MISSES READs in a row unanswered, or any exception (Ctrl-C too), make a safe
 stop: torque off on both servos, the loop does not resume.
 
 On the board MicroPython runs this file at boot as __main__; it starts ``main`` only when
@@ -53,6 +54,10 @@ from nlsoft.errors import InputError
 from nlsoft.model import W_SENSORS, load_model, model_from_dict
 
 HOLD_FEED_US = 100000  # [us] watchdog feeding period while idling after a stop (our choice)
+# What a servo whose Torque Limit reads 0 is told (e-Manual, Torque Limit: an alarm shutdown
+# sets it to 0; Torque Enable does not restore it, a power cycle restores Max Torque).
+TORQUE_LIMIT_ZERO = ("Torque Limit 0, as an alarm shutdown leaves it: remove the cause, "
+                     "then power the servos off and on")
 
 
 class SetupError(Exception):
@@ -197,8 +202,8 @@ class App:
         self.pacer = Pacer(hw.clock, self.period_us)
         self.k = 0  # samples run
         self.overruns = 0  # periods that ended late
-        self.misses = [0] * len(cfg.SERVO_IDS)  # PINGs in a row each servo left unanswered
-        self.pings = 0  # PINGs sent: the next goes to servo pings % len(SERVO_IDS)
+        self.misses = [0] * len(cfg.SERVO_IDS)  # READs in a row each servo left unanswered
+        self.asks = 0  # status READs sent: the next goes to servo asks % len(SERVO_IDS)
         unknown = [e for e in cfg.SERVO_STOP_ERRORS if e not in dxl.ERROR_BITS]
         if unknown:
             raise SetupError(f"config: SERVO_STOP_ERRORS {unknown!r}: not among "
@@ -294,7 +299,7 @@ class App:
         FAULT_STOP_STEPS faulty steps in a row made a safe stop ("fault: <kind>"),
         OVERRUN_STOP_STEPS periods in a row late by more than OVERRUN_STOP_LATE of the period
         did ("overrun: ...") or a servo's status did ("servo 1 (ID 1): overload", "servo 2
-        (ID 2): no answer to 3 PINGs in a row"); returns that reason."""
+        (ID 2): no answer to 3 READs in a row"); returns that reason."""
         cfg, hw, ctl, clock = self.cfg, self.hw, self.ctl, self.hw.clock
         faulty = 0  # faulty steps in a row
         late = 0  # periods in a row late by more than OVERRUN_STOP_LATE
@@ -353,8 +358,7 @@ class App:
                                  "baud rate, the RX line, the servo's power and its Status "
                                  "Return Level; SERVO_STATUS_EVERY = 0 runs without status)")
             if status.value() == 0:
-                raise SetupError(f"{name}: Torque Limit 0, as an alarm shutdown leaves it: "
-                                 "remove the cause, then power the servos off and on")
+                raise SetupError(f"{name}: {TORQUE_LIMIT_ZERO}")
 
     def watch_servos(self, j):
         """``servo_status`` in period j of calibration or settling, a SetupError (so a
@@ -364,23 +368,31 @@ class App:
             raise SetupError(reason)
 
     def servo_status(self, j):
-        """In period j of a phase: PING the next servo in turn every SERVO_STATUS_EVERY
-        periods, half that away from the telemetry lines (TELEMETRY_EVERY is a multiple of
-        it as shipped). Returns the reason for a safe stop (an error of SERVO_STOP_ERRORS,
-        or SERVO_STATUS_MISSES PINGs of one servo in a row unanswered), or None."""
+        """In period j of a phase: READ the Torque Limit of the next servo in turn every
+        SERVO_STATUS_EVERY periods, half that away from the telemetry lines
+        (TELEMETRY_EVERY is a multiple of it as shipped). The answer carries the servo's
+        Error byte, and a limit of 0 shows an alarm shutdown whose error has cleared since
+        (an overload ends once the torque is off), which a PING would not show. Returns
+        the reason for a safe stop (an error of SERVO_STOP_ERRORS, Torque Limit 0, or
+        SERVO_STATUS_MISSES READs of one servo in a row unanswered), or None."""
         cfg = self.cfg
         every = cfg.SERVO_STATUS_EVERY
         if not every or (j + 1) % every != every // 2:
             return None
-        i = self.pings % len(cfg.SERVO_IDS)
-        self.pings += 1
-        status = self.hw.bus.ping(cfg.SERVO_IDS[i], cfg.SERVO_REPLY_TIMEOUT_US)
-        self.misses[i] = self.misses[i] + 1 if status is None else 0
+        i = self.asks % len(cfg.SERVO_IDS)
+        self.asks += 1
+        status = self.hw.bus.read(cfg.SERVO_IDS[i], dxl.TORQUE_LIMIT, cfg.SERVO_REPLY_TIMEOUT_US)
         errors = None if status is None else _stop_errors(cfg, status)
         if errors:
             return f"{_servo_name(cfg, i)}: {errors}"
-        if self.misses[i] >= cfg.SERVO_STATUS_MISSES:
-            return f"{_servo_name(cfg, i)}: no answer to {self.misses[i]} PINGs in a row"
+        if status is None or len(status.params) != dxl.TORQUE_LIMIT[1]:
+            self.misses[i] += 1
+            if self.misses[i] >= cfg.SERVO_STATUS_MISSES:
+                return f"{_servo_name(cfg, i)}: no answer to {self.misses[i]} READs in a row"
+            return None
+        self.misses[i] = 0
+        if status.value() == 0:
+            return f"{_servo_name(cfg, i)}: {TORQUE_LIMIT_ZERO}"
         return None
 
     def stream(self, k, raw, u, loop_us):

@@ -8,10 +8,9 @@ in the tests on simulated pins, UARTs and clocks, under CPython and under MicroP
 
 The Dynamixel packets come from ``nlsoft.dynamixel`` (Protocol 1.0, ROBOTIS e-Manual;
 docs/protocol.md): SYNC_WRITE to the broadcast ID for every command. A broadcast gets no
-status packet back (same page), so the application PINGs one servo at a time to read its
-Error byte (``DynamixelBus.ping``): a servo that cut its torque on overload or
-overheating says so there; before the torque goes on it READs each servo's Torque
-Limit. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on, 0
+status packet back (same page), so the application READs one servo's Torque Limit at a
+time (``DynamixelBus.read``): the answer's Error byte says whether the servo is overloaded
+or overheating, and a limit of 0 that an alarm shutdown cut its torque. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on, 0
 off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg a
 tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick, 0
 = the motor's full speed without speed control).
@@ -64,7 +63,7 @@ class ServoMap:
 
 class DynamixelBus:
     """Servos on a half-duplex Dynamixel bus: SYNC_WRITE packets through ``uart``, and
-    PING and READ packets answered on it.
+    READ packets answered on it.
 
     dir_pin high while transmitting (e-Manual "Communication Circuit": DIRECTION485 high
     sends TxD to D+/D-), then, once ``uart.flush()`` returns (all bytes handed to the
@@ -83,7 +82,7 @@ class DynamixelBus:
         """Write ``packet``, then drop what the UART heard meanwhile: a transceiver that
         echoes would otherwise fill the receive buffer with every period's packet, and
         the ESP32's UART driver keeps the oldest bytes and holds back the rest, so a
-        PING's echo could arrive after its drop and read as an answer."""
+        READ's echo could arrive after its drop and read as an answer."""
         self.dir_pin.value(1)
         self.uart.write(packet)
         self.uart.flush()
@@ -96,14 +95,10 @@ class DynamixelBus:
                 break
             self.uart.read(n)
 
-    def ping(self, servo_id, timeout_us):
-        """PING servo ``servo_id``: its status packet (dxl.Status, whose Error byte holds
-        the servo's alarms), or None (``ask``)."""
-        return self.ask(servo_id, dxl.ping_packet(servo_id), timeout_us)
-
     def read(self, servo_id, register, timeout_us):
-        """READ ``register`` (address, size) of servo ``servo_id``: its status packet,
-        the value in its parameters (Status.value()), or None (``ask``)."""
+        """READ ``register`` (address, size) of servo ``servo_id``: its status packet
+        (dxl.Status: the Error byte holds the servo's alarms, the parameters the value,
+        Status.value()), or None (``ask``)."""
         return self.ask(servo_id, dxl.read_register(servo_id, register), timeout_us)
 
     def ask(self, servo_id, packet, timeout_us):

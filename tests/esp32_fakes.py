@@ -82,7 +82,8 @@ class FakeBusUart:
 
     errors: {servo id: [Error byte of its answer 0, 1, ...]}, the last one repeated, None
     for no answer; servos not named answer without error. torque_limit: {servo id:
-    Torque Limit}, 1023 if not named. An answer can be read RETURN_DELAY_US and its own
+    Torque Limit, or [Torque Limit in answer 0, 1, ...], the last one repeated}, 1023 if
+    not named. An answer can be read RETURN_DELAY_US and its own
     transmission after the request was written (the fake's flush takes no time, as a
     real one takes the request's). echo: the transceiver hears what is sent, so every
     write can be read back at once. stray: servo id whose answer (overload) comes first,
@@ -116,7 +117,10 @@ class FakeBusUart:
         if data[4] == dxl.INSTR_PING:
             self.reply(data[2], b"")
         if data[4] == dxl.INSTR_READ and (data[5], data[6]) == dxl.TORQUE_LIMIT:
-            self.reply(data[2], dxl.encode_value(self.torque_limit.get(data[2], 1023), 2))
+            limit = self.torque_limit.get(data[2], 1023)
+            if isinstance(limit, list):
+                limit = limit[min(self.asked.get(data[2], 0), len(limit) - 1)]
+            self.reply(data[2], dxl.encode_value(limit, 2))
 
     def reply(self, servo_id, params):
         n = self.asked.get(servo_id, 0)

@@ -377,7 +377,7 @@ reason = app.run()
 rec.dump(reason=reason, overruns=app.overruns, k=app.k, now=clock.now)
 """, board_files(weights, path, [ADC_FULL] * 11))
     assert out["reason"] == "end of path" and out["k"] == LOOP_STEPS
-    # each servo answered before any move; the first loop PING would be at sample 30
+    # each servo answered before any move; the first loop READ would be at sample 30
     assert asked(out["packets"]) == [(0, 1, "READ"), (1, 2, "READ")]
     writes = sync_writes(out["packets"])  # every packet parses, checksums hold
     u0_ticks = {i + 1: math.floor(512 + u * TICKS_PER_RAD + 0.5)
@@ -490,14 +490,14 @@ rec.dump(reason=reason, k=app.k, overruns=app.overruns)
         assert sync_writes(out["packets"])[-1][0] == 30  # still tracking: a goal
 
 
-STATUS_EVERY = 4  # [samples] SERVO_STATUS_EVERY in the servo-status tests: PINGs at
-# samples 2 (servo 1), 6 (servo 2), 10 (1), 14 (2), ... (main.App.due)
+STATUS_EVERY = 4  # [samples] SERVO_STATUS_EVERY in the servo-status tests: READs at
+# samples 2 (servo 1), 6 (servo 2), 10 (1), 14 (2), ... (main.App.servo_status)
 RETURN_DELAY_US = 500  # [us] the fake servos' Return Delay Time, the RX-64's factory value
-# A loop PING: the request's one-character wait, then polls one character apart until the
-# answer (the delay and 6 bytes at 57600 bit/s after the write) can be read: 1566 us.
-PING_US = CHAR_US * math.ceil((RETURN_DELAY_US + 6 * CHAR_US) / CHAR_US)
+# A loop READ: the request's one-character wait, then polls one character apart until the
+# answer (the delay and 8 bytes at 57600 bit/s after the write) can be read: 1914 us.
+READ_US = CHAR_US * math.ceil((RETURN_DELAY_US + 8 * CHAR_US) / CHAR_US)
 # Unanswered: the wait, then polls until SERVO_REPLY_TIMEOUT_US (3000) has passed: 3306 us.
-UNANSWERED_PING_US = CHAR_US + CHAR_US * math.ceil(3000 / CHAR_US)
+UNANSWERED_READ_US = CHAR_US + CHAR_US * math.ceil(3000 / CHAR_US)
 STATUS_STEPS = 34
 
 
@@ -519,25 +519,32 @@ rec.dump(reason=reason, k=app.k, stopped=app.stopped)
 """, board_files("fc", eight_path("fc", STATUS_STEPS + 1), [ADC_FULL] * 11))
 
 
-@pytest.mark.parametrize("errors, echo, stop_k, reason", [
-    # Answers 0 and 1 of each servo: the start's READ and the settling's PING (its samples
-    # 2 and 6 of 6); then servo 1's PINGs at loop samples 2, 10, ..., servo 2's at 6, 14, ...
-    ({2: [0, 0, 0, 0x20]}, False, 14, "servo 2 (ID 2): overload"),
-    ({2: [0, 0, 0x01]}, False, 6, "servo 2 (ID 2): input voltage"),
-    ({1: [0, 0, 0, 0x02]}, False, 10, "servo 1 (ID 1): angle limit"),
-    ({1: [0, 0, 0x24]}, False, 2, "servo 1 (ID 1): overheating and overload"),
-    # servo 1's PINGs at samples 2, 10, 18 go unanswered: SERVO_STATUS_MISSES = 3
-    ({1: [0, 0, None]}, False, 18, "servo 1 (ID 1): no answer to 3 PINGs in a row"),
+LIMIT_ZERO = ("Torque Limit 0, as an alarm shutdown leaves it: remove the cause, then power "
+              "the servos off and on")
+
+
+@pytest.mark.parametrize("errors, limits, echo, stop_k, reason", [
+    # Answers 0 and 1 of each servo: the start's READ and the settling's (its samples 2
+    # and 6 of 6); then servo 1's READs at loop samples 2, 10, ..., servo 2's at 6, 14, ...
+    ({2: [0, 0, 0, 0x20]}, {}, False, 14, "servo 2 (ID 2): overload"),
+    ({2: [0, 0, 0x01]}, {}, False, 6, "servo 2 (ID 2): input voltage"),
+    ({1: [0, 0, 0, 0x02]}, {}, False, 10, "servo 1 (ID 1): angle limit"),
+    ({1: [0, 0, 0x24]}, {}, False, 2, "servo 1 (ID 1): overheating and overload"),
+    # an alarm shutdown whose error has cleared: no error bit, but the limit is 0
+    ({}, {2: [1023, 1023, 1023, 0]}, False, 14, f"servo 2 (ID 2): {LIMIT_ZERO}"),
+    # servo 1's READs at samples 2, 10, 18 go unanswered: SERVO_STATUS_MISSES = 3
+    ({1: [0, 0, None]}, {}, False, 18, "servo 1 (ID 1): no answer to 3 READs in a row"),
     # unanswered at 2, 10, answered at 18, unanswered at 26, 34: the answer reset the count
-    ({1: [0, 0, None, None, 0, None]}, False, None, None),
-    ({1: [0, 0, 0x08 | 0x10 | 0x40]}, False, None, None),  # range, checksum, instruction
-    # A transceiver that echoes: the PING heard back reads as a status packet from ID 1
-    # with Error byte 0x01, "input voltage", unless the bus drops it.
-    ({}, True, None, None),
+    ({1: [0, 0, None, None, 0, None]}, {}, False, None, None),
+    ({1: [0, 0, 0x08 | 0x10 | 0x40]}, {}, False, None, None),  # range, checksum, instruction
+    # A transceiver that echoes: the READ heard back reads as a status packet from ID 1
+    # with Error byte 0x02, "angle limit", unless the bus drops it.
+    ({}, {}, True, None, None),
 ])
-def test_servo_status_makes_a_safe_stop(board, errors, echo, stop_k, reason):
+def test_servo_status_makes_a_safe_stop(board, errors, limits, echo, stop_k, reason):
     steps = STATUS_STEPS
-    out = servo_status_run(board, STATUS_EVERY, {"errors": errors, "echo": echo})
+    out = servo_status_run(board, STATUS_EVERY,
+                           {"errors": errors, "torque_limit": limits, "echo": echo})
     k = steps if stop_k is None else stop_k
     assert (out["reason"], out["k"], out["stopped"]) == (
         ("end of path", steps, None) if reason is None else (reason, stop_k, reason))
@@ -545,18 +552,18 @@ def test_servo_status_makes_a_safe_stop(board, errors, echo, stop_k, reason):
     # READ of Torque Limit from ID 1 and 2: FF FF ID 04 02 22 02 CHKSUM (e-Manual, Read)
     assert packets[:2] == [[0xFF, 0xFF, 0x01, 0x04, 0x02, 0x22, 0x02, 0xD4],
                            [0xFF, 0xFF, 0x02, 0x04, 0x02, 0x22, 0x02, 0xD3]]
-    # the settling PINGs servo 1 and 2 at its samples 2 and 6; then the loop's
+    # the settling READs servo 1 and 2 at its samples 2 and 6; then the loop's
     settle, loop = [1, 2], [(j + 1) // STATUS_EVERY % 2 + 1 for j in range(k)
                          if (j + 1) % STATUS_EVERY == STATUS_EVERY // 2]
     requests = asked(packets)
-    assert [r[1:] for r in requests[2:]] == [(i, "PING") for i in settle + loop]
-    assert packets[requests[2][0]] == [0xFF, 0xFF, 0x01, 0x02, 0x01, 0xFB]  # e-Manual, Ping
+    assert [r[1:] for r in requests[2:]] == [(i, "READ") for i in settle + loop]
+    assert packets[requests[2][0]] == packets[0]  # the same READ of Torque Limit
     writes = sync_writes(packets)
     assert writes[2] == (24, {1: 1, 2: 1})  # the torque goes on after both answered
     if reason is not None:
         assert out["lines"][-1] == f"STOP,{stop_k},{reason}"
         assert writes[-1] == (24, {1: 0, 2: 0})  # torque off
-    loop_us, sent = [], {1: 2, 2: 2}  # answers each servo gave: the READ, a PING
+    loop_us, sent = [], {1: 2, 2: 2}  # answers each servo gave: the start's, the settling's
     for j in range(k):
         loop_us.append(WORK_US + CHAR_US)
         if (j + 1) % STATUS_EVERY == STATUS_EVERY // 2:
@@ -564,19 +571,19 @@ def test_servo_status_makes_a_safe_stop(board, errors, echo, stop_k, reason):
             answers = errors.get(servo, [0])
             answered = answers[min(sent[servo], len(answers) - 1)] is not None
             sent[servo] += 1
-            loop_us[-1] += PING_US if answered else UNANSWERED_PING_US
+            loop_us[-1] += READ_US if answered else UNANSWERED_READ_US
     assert [r["loop_us"] for r in telemetry(out["lines"])] == loop_us
 
 
 @pytest.mark.parametrize("servos", [{"echo": True}, {"stray": 3}])
 def test_an_echo_or_another_servos_answer_is_not_the_answer(board, servos):
-    """With 40 samples between PINGs the echoes of 19 goal packets (266 bytes) overflow
-    the bus UART's 256-byte buffer unless every packet's echo is dropped, and the PING's
-    echo then arrives after its drop (an "input voltage" answer from ID 1); an overload
+    """With 40 samples between READs the echoes of 19 goal packets (266 bytes) overflow
+    the bus UART's 256-byte buffer unless every packet's echo is dropped, and the READ's
+    echo then arrives after its drop (an "angle limit" answer from ID 1); an overload
     answer from servo 3 is not servo 1's or 2's."""
     out = servo_status_run(board, 40, servos)
     assert (out["reason"], out["k"]) == ("end of path", STATUS_STEPS)
-    assert [r[1:] for r in asked(out["packets"])] == [(1, "READ"), (2, "READ"), (1, "PING")]
+    assert [r[1:] for r in asked(out["packets"])] == [(1, "READ"), (2, "READ"), (1, "READ")]
 
 
 @pytest.mark.parametrize("errors, limits, message", [
@@ -584,8 +591,7 @@ def test_an_echo_or_another_servos_answer_is_not_the_answer(board, servos):
                       "DXL_UART's baud rate, the RX line, the servo's power and its Status "
                       "Return Level; SERVO_STATUS_EVERY = 0 runs without status)"),
     ({1: [0x04]}, {}, "servo 1 (ID 1): overheating"),
-    ({}, {2: 0}, "servo 2 (ID 2): Torque Limit 0, as an alarm shutdown leaves it: remove "
-                 "the cause, then power the servos off and on"),
+    ({}, {2: 0}, f"servo 2 (ID 2): {LIMIT_ZERO}"),
     ({1: [None]}, {}, None),  # SERVO_STATUS_EVERY = 0: nothing asked, as for a bus without RX
 ])
 def test_the_servos_must_answer_before_the_torque_goes_on(board, errors, limits, message):
@@ -614,7 +620,7 @@ rec.dump(error=error)
         assert sync_writes(out["packets"]) == []
 
 
-def test_calibration_asks_the_servos_first_and_pings_them_while_it_runs(board):
+def test_calibration_asks_the_servos_first_and_again_while_it_runs(board):
     """An overload in the calibration's corners stops it: main's safe stop."""
     settings = dict(CAL_SETTINGS, SERVO_STATUS_EVERY=24)
     out = board(f"""
@@ -632,10 +638,11 @@ rec.dump(raised=raised, reads=feed.reads)
 """, board_files("fc", eight_path("fc", 6)))
     assert out["raised"] == "servo 2 (ID 2): overload"
     requests = asked(out["packets"])
-    # READs before anything else; PINGs at calibration samples 12 (servo 1), 36 (2), 60
-    # (1) and 84 (2: its second PING, the overload), 18 samples a pose: across the poses
-    assert [r[1:] for r in requests] == [(1, "READ"), (2, "READ"), (1, "PING"), (2, "PING"),
-                                         (1, "PING"), (2, "PING")]
+    # READs before anything else, then at calibration samples 12 (servo 1), 36 (2), 60
+    # (1) and 84 (2: its second in the calibration, the overload), 18 samples a pose:
+    # across the poses
+    assert [r[1:] for r in requests] == [(1, "READ"), (2, "READ"), (1, "READ"), (2, "READ"),
+                                         (1, "READ"), (2, "READ")]
     assert out["reads"] == 83  # the samples before the 84th
     # MicroPython's repr of an exception ends in ",)"
     assert out["lines"][-1].startswith("STOP,0,exception: SetupError('servo 2 (ID 2): overload'")
@@ -785,7 +792,7 @@ print(json.dumps({{"calls": machine.CALLS, "first": first, "reset": hw.reset_by_
         assert calls[0] == ["UART", 1, 115200, 19, 18, [["rxbuf", 4096], ["timeout", 0]]]
         assert out["full"] == 4096 - 256  # the overflow rule knows the buffer's size
         rest = calls[1:]
-    # the Dynamixel UART 2 at the RX-64's 57600 bit/s, reads not blocking (PING answers), the
+    # the Dynamixel UART 2 at the RX-64's 57600 bit/s, reads not blocking (READ answers), the
     # direction pin low; the watchdog only once started (5000 ms), fed after that
     assert rest[:4] == [["UART", 2, 57600, 23, 22, [["timeout", 0]]], ["Pin", 4, 1, 0],
                         ["WDT", 5000], ["feed"]]
