@@ -6,7 +6,7 @@ One period of ``App.run``, for sample k of the reference path:
     l = normalise(raw, max_raw)              calibration maxima, clipped to [0, 1]
     u = ctl.step(l, y_ref(k+1 .. k+N))       nlsoft.controller: u_k (2,) [rad]
     bus.goal(servo.ticks(u))                 Dynamixel SYNC_WRITE to Goal Position
-    bus.read(id, TORQUE_LIMIT) every SERVO_STATUS_EVERY   one servo in turn: Error byte, limit
+    bus.read(id, TORQUE_LIMIT)               every SERVO_STATUS_EVERY, one servo in turn
     watchdog.feed(); telemetry every TELEMETRY_EVERY samples; sleep to the next period
 
 ``main`` is the board's whole sequence: after a watchdog reset it only turns the torque
@@ -18,8 +18,8 @@ Torque Limit; while the torque is on, they are asked again in turn (calibration 
 settling too).
 FAULT_STOP_STEPS faulty steps in a row, OVERRUN_STOP_STEPS periods in a row late by more
 than OVERRUN_STOP_LATE, a servo that reports an error of SERVO_STOP_ERRORS or a Torque
-Limit of 0 or leaves SERVO_STATUS_MISSES READs in a row unanswered, or any exception (Ctrl-C too), make a safe
-stop: torque off on both servos, the loop does not resume.
+Limit of 0 or leaves SERVO_STATUS_MISSES READs in a row unanswered, or any exception
+(Ctrl-C too), make a safe stop: torque off on both servos, the loop does not resume.
 
 On the board MicroPython runs this file at boot as __main__; it starts ``main`` only when
 ``sys.platform == "esp32"`` and config.AUTORUN, so the tests import it freely. Telemetry
@@ -374,7 +374,8 @@ class App:
         Error byte, and a limit of 0 shows an alarm shutdown whose error has cleared since
         (an overload ends once the torque is off), which a PING would not show. Returns
         the reason for a safe stop (an error of SERVO_STOP_ERRORS, Torque Limit 0, or
-        SERVO_STATUS_MISSES READs of one servo in a row unanswered), or None."""
+        SERVO_STATUS_MISSES READs of one servo in a row unanswered: an answer without
+        the limit's 2 bytes counts as none), or None."""
         cfg = self.cfg
         every = cfg.SERVO_STATUS_EVERY
         if not every or (j + 1) % every != every // 2:

@@ -9,11 +9,12 @@ in the tests on simulated pins, UARTs and clocks, under CPython and under MicroP
 The Dynamixel packets come from ``nlsoft.dynamixel`` (Protocol 1.0, ROBOTIS e-Manual;
 docs/protocol.md): SYNC_WRITE to the broadcast ID for every command. A broadcast gets no
 status packet back (same page), so the application READs one servo's Torque Limit at a
-time (``DynamixelBus.read``): the answer's Error byte says whether the servo is overloaded
-or overheating, and a limit of 0 that an alarm shutdown cut its torque. RX-64 control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on, 0
-off), Goal Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg a
-tick, 512 = the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick, 0
-= the motor's full speed without speed control).
+time (``DynamixelBus.read``): the answer's Error byte says whether the servo is
+overloaded or overheating, and a limit of 0 that an alarm shutdown cut its torque. RX-64
+control table (e-Manual, "RX-64"): Torque Enable at 24 (1 byte, 1 on, 0 off), Goal
+Position at 30 (2 bytes, little endian, 0 .. 1023 over 300 deg, 300/1024 deg a tick, 512
+= the centre, 150 deg), Moving Speed at 32 (2 bytes, about 0.111 rpm a tick, 0 = the
+motor's full speed without speed control).
 """
 
 import math

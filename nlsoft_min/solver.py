@@ -19,6 +19,8 @@ The small dense solve is written out (no linalg.solve) so that MicroPython can m
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 MU_LADDER = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1.0, 1e2)  # Levenberg damping tried in turn
@@ -38,6 +40,7 @@ def cholesky_solve(A, g, shift=0.0):
     None if that is not positive definite (a pivot <= 0 or not finite). The shift (the
     Levenberg damping) goes onto the diagonal as it is read: no (C, C) copy of A."""
     C = A.shape[0]
+    shift = np.array([shift], dtype=A.dtype)[0]  # in A's precision, whatever its type
     L = np.zeros((C, C), dtype=A.dtype)
     for i in range(C):
         for j in range(i + 1):
@@ -82,6 +85,8 @@ def newton_direction(H, g, scale=None):
     here unless given."""
     if scale is None:
         scale = gershgorin(H)  # H + 1e2 scale I is positive definite
+    if not math.isfinite(scale):  # an inf or NaN in H, or a row sum beyond the float range
+        return None
     minus_g = -g
     for mu in MU_LADDER:
         step = cholesky_solve(H, minus_g, mu * scale)

@@ -80,16 +80,16 @@ class FakeBusUart:
     """The Dynamixel UART and the servos on it: records writes; keeps the last goal
     [ticks] per servo id; the servos answer PINGs and READs of Torque Limit.
 
-    errors: {servo id: [Error byte of its answer 0, 1, ...]}, the last one repeated, None
-    for no answer; servos not named answer without error. torque_limit: {servo id:
+    errors: {servo id: [Error byte of its answer 0, 1, ...]}, the last one repeated,
+    None for no answer; servos not named answer without error. torque_limit: {servo id:
     Torque Limit, or [Torque Limit in answer 0, 1, ...], the last one repeated}, 1023 if
-    not named. An answer can be read RETURN_DELAY_US and its own
-    transmission after the request was written (the fake's flush takes no time, as a
-    real one takes the request's). echo: the transceiver hears what is sent, so every
-    write can be read back at once. stray: servo id whose answer (overload) comes first,
-    before the asked servo's. As the ESP32's UART driver, the receive buffer keeps the
-    oldest RXBUF_BYTES and the UART's FIFO the next FIFO_BYTES, which move in as reads
-    make room; later bytes are lost.
+    not named; None answers without the value (a short status packet). An answer can be
+    read RETURN_DELAY_US and its own transmission after the request was written (the
+    fake's flush takes no time, as a real one takes the request's). echo: the
+    transceiver hears what is sent, so every write can be read back at once. stray:
+    servo id whose answer (overload) comes first, before the asked servo's. As the
+    ESP32's UART driver, the receive buffer keeps the oldest RXBUF_BYTES and the UART's
+    FIFO the next FIFO_BYTES, which move in as reads make room; later bytes are lost.
     """
 
     def __init__(self, recorder, clock, errors=None, torque_limit=None, echo=False,
@@ -120,7 +120,7 @@ class FakeBusUart:
             limit = self.torque_limit.get(data[2], 1023)
             if isinstance(limit, list):
                 limit = limit[min(self.asked.get(data[2], 0), len(limit) - 1)]
-            self.reply(data[2], dxl.encode_value(limit, 2))
+            self.reply(data[2], b"" if limit is None else dxl.encode_value(limit, 2))
 
     def reply(self, servo_id, params):
         n = self.asked.get(servo_id, 0)

@@ -496,6 +496,7 @@ RETURN_DELAY_US = 500  # [us] the fake servos' Return Delay Time, the RX-64's fa
 # A loop READ: the request's one-character wait, then polls one character apart until the
 # answer (the delay and 8 bytes at 57600 bit/s after the write) can be read: 1914 us.
 READ_US = CHAR_US * math.ceil((RETURN_DELAY_US + 8 * CHAR_US) / CHAR_US)
+SHORT_READ_US = CHAR_US * math.ceil((RETURN_DELAY_US + 6 * CHAR_US) / CHAR_US)  # no value
 # Unanswered: the wait, then polls until SERVO_REPLY_TIMEOUT_US (3000) has passed: 3306 us.
 UNANSWERED_READ_US = CHAR_US + CHAR_US * math.ceil(3000 / CHAR_US)
 STATUS_STEPS = 34
@@ -534,6 +535,8 @@ LIMIT_ZERO = ("Torque Limit 0, as an alarm shutdown leaves it: remove the cause,
     ({}, {2: [1023, 1023, 1023, 0]}, False, 14, f"servo 2 (ID 2): {LIMIT_ZERO}"),
     # servo 1's READs at samples 2, 10, 18 go unanswered: SERVO_STATUS_MISSES = 3
     ({1: [0, 0, None]}, {}, False, 18, "servo 1 (ID 1): no answer to 3 READs in a row"),
+    # answered without the limit's 2 bytes: no answer either
+    ({}, {1: [1023, 1023, None]}, False, 18, "servo 1 (ID 1): no answer to 3 READs in a row"),
     # unanswered at 2, 10, answered at 18, unanswered at 26, 34: the answer reset the count
     ({1: [0, 0, None, None, 0, None]}, {}, False, None, None),
     ({1: [0, 0, 0x08 | 0x10 | 0x40]}, {}, False, None, None),  # range, checksum, instruction
@@ -570,8 +573,10 @@ def test_servo_status_makes_a_safe_stop(board, errors, limits, echo, stop_k, rea
             servo = (j + 1) // STATUS_EVERY % 2 + 1
             answers = errors.get(servo, [0])
             answered = answers[min(sent[servo], len(answers) - 1)] is not None
+            values = limits.get(servo, [1023])
+            short = values[min(sent[servo], len(values) - 1)] is None
             sent[servo] += 1
-            loop_us[-1] += READ_US if answered else UNANSWERED_READ_US
+            loop_us[-1] += (SHORT_READ_US if short else READ_US) if answered else UNANSWERED_READ_US
     assert [r["loop_us"] for r in telemetry(out["lines"])] == loop_us
 
 
@@ -592,6 +597,9 @@ def test_an_echo_or_another_servos_answer_is_not_the_answer(board, servos):
                       "Return Level; SERVO_STATUS_EVERY = 0 runs without status)"),
     ({1: [0x04]}, {}, "servo 1 (ID 1): overheating"),
     ({}, {2: 0}, f"servo 2 (ID 2): {LIMIT_ZERO}"),
+    ({}, {1: None}, "servo 1 (ID 1): no answer to a READ within 3000 us (check its ID, "
+                    "DXL_UART's baud rate, the RX line, the servo's power and its Status "
+                    "Return Level; SERVO_STATUS_EVERY = 0 runs without status)"),
     ({1: [None]}, {}, None),  # SERVO_STATUS_EVERY = 0: nothing asked, as for a bus without RX
 ])
 def test_the_servos_must_answer_before_the_torque_goes_on(board, errors, limits, message):

@@ -63,6 +63,31 @@ def test_newton_direction_is_a_descent_direction_for_indefinite_H():
     assert newton_direction(np.full((2, 2), np.nan), np.ones(2)) is None
 
 
+@pytest.mark.parametrize("H", [np.array([[np.inf, 0.0], [0.0, 1.0]]),
+                               np.array([[3e38, 1e38], [1e38, 3e38]], dtype=np.float32)])
+def test_newton_direction_is_none_for_an_infinite_hessian(H):
+    """An inf in H, or float32 row sums beyond its range (gershgorin = inf): no step. With
+    the damping added inside the factorisation only the diagonal went inf, and the step
+    came out as zeros."""
+    with np.errstate(over="ignore"):
+        assert newton_direction(H, np.ones(2, dtype=H.dtype)) is None
+
+
+def test_the_damping_is_added_in_the_matrix_precision():
+    """cholesky_solve(A, g, shift) is the solve of A + shift I formed in A's dtype, as the
+    board forms it in float32, whatever the shift's type: a float64 shift (as numpy 1 also
+    makes of a Python float added to a float32 scalar) added as it is changed 283 of 500
+    float32 solves in a review's check."""
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        B = rng.standard_normal((3, 3)).astype(np.float32)
+        A, g = np.dot(B, B.T) + np.float32(0.1), rng.standard_normal(3).astype(np.float32)
+        shift = np.float64(rng.uniform(1e-8, 1.0) / 3.0)  # not a float32 number
+        x = cholesky_solve(A, g, shift)
+        want = cholesky_solve(A + np.float32(shift) * np.eye(3, dtype=np.float32), g)
+        assert x.dtype == np.float32 and np.array_equal(x, want), (x, want)
+
+
 def test_newton_direction_is_the_newton_step_for_positive_definite_H():
     rng = np.random.default_rng(2)
     A = rng.standard_normal((5, 5))
