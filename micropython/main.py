@@ -352,7 +352,7 @@ class App:
             errors = None if status is None else _stop_errors(cfg, status)
             if errors:
                 raise SetupError(f"{name}: {errors}")
-            if status is None or len(status.params) != dxl.TORQUE_LIMIT[1]:
+            if not _limit_read(status):
                 raise SetupError(f"{name}: no answer to a READ within "
                                  f"{cfg.SERVO_REPLY_TIMEOUT_US} us (check its ID, DXL_UART's "
                                  "baud rate, the RX line, the servo's power and its Status "
@@ -386,7 +386,7 @@ class App:
         errors = None if status is None else _stop_errors(cfg, status)
         if errors:
             return f"{_servo_name(cfg, i)}: {errors}"
-        if status is None or len(status.params) != dxl.TORQUE_LIMIT[1]:
+        if not _limit_read(status):
             self.misses[i] += 1
             if self.misses[i] >= cfg.SERVO_STATUS_MISSES:
                 return f"{_servo_name(cfg, i)}: no answer to {self.misses[i]} READs in a row"
@@ -461,6 +461,11 @@ def main(cfg, hw, hold_s=None):
 
 def _servo_name(cfg, i):
     return f"servo {i + 1} (ID {cfg.SERVO_IDS[i]})"
+
+
+def _limit_read(status):
+    """Whether ``status`` (or None) is an answer holding the Torque Limit's 2 bytes."""
+    return status is not None and len(status.params) == dxl.TORQUE_LIMIT[1]
 
 
 def _stop_errors(cfg, status):
