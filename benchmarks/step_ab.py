@@ -6,8 +6,9 @@ On a host whose speed drifts from minute to minute (the 2-core EPYC of 2026-12-2
 by up to two times), two ``nlsoft-min bench`` runs made minutes apart compare the hosts'
 moods as much as the code. This checks the revision out into a temporary git worktree
 and times both trees in alternating child processes (``--rounds`` of each), every
-model and derivative mode, N = 3, at the twin's start pose as ``bench`` does; it reports
-each tree's median over the rounds of the per-round medians, and their ratio. The child
+model and derivative mode, N = 3, at the twin's start pose with ``bench``'s own step
+timer (``experiments._step_ms``, each tree's); it reports each tree's median over the
+rounds of the per-round medians, and their ratio. The child
 processes import nlsoft_min from their tree through PYTHONPATH, so neither tree's code
 is loaded into this process.
 """
@@ -26,35 +27,21 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = ("fc", "gru", "lstm")
 MODES = ("stencil", "stencil-shared", "backprop", "chain")
-WARMUP = 200  # steps before the timed ones
 
-# Run in a child process, with PYTHONPATH set to the tree to time: one line of JSON.
+# Run in a child process, with PYTHONPATH set to the tree to time: one line of JSON. The
+# timing is bench's own (experiments._step_ms), so both trees are timed by their own code.
 CHILD = """
-import json, sys, time
-import numpy as np
-from nlsoft_min.controller import Controller, ControllerConfig
+import json, sys
+from nlsoft_min.experiments import _step_ms
 from nlsoft_min.files import ROOT
 from nlsoft_min.model import load_model
 from nlsoft_min.plant import PlantParams, SoftActuator
-models, modes = sys.argv[1].split(","), sys.argv[2].split(",")
-steps, warmup = int(sys.argv[3]), int(sys.argv[4])
-out = {}
-for arch in models:
-    for mode in modes:
-        model = load_model(ROOT / "weights" / f"{arch}.json")
-        params = PlantParams()
-        obs = SoftActuator(params, seed=0).reset()
-        ctl = Controller(model, ControllerConfig(N=3, mode=mode))
-        ctl.reset(params.u_start_rad, obs.position_mm)
-        ref = np.tile(obs.position_mm, (3, 1))
-        for _ in range(warmup):
-            ctl.step(obs.sensors, ref)
-        times = np.zeros(steps)
-        for i in range(steps):
-            t0 = time.perf_counter()
-            ctl.step(obs.sensors, ref)
-            times[i] = time.perf_counter() - t0
-        out[f"{arch}/{mode}"] = 1e3 * float(np.median(times))
+models, modes, steps = sys.argv[1].split(","), sys.argv[2].split(","), int(sys.argv[3])
+params = PlantParams()
+obs = SoftActuator(params, seed=0).reset()
+out = {f"{arch}/{mode}": _step_ms(load_model(ROOT / "weights" / f"{arch}.json"), 3, mode,
+                                  obs.sensors, obs.position_mm, params.u_start_rad, steps)
+       for arch in models for mode in modes}
 print(json.dumps({"root": str(ROOT), "step_ms": out}))
 """
 
@@ -63,8 +50,8 @@ def time_tree(tree: Path, models, modes, steps: int, cwd: str) -> dict:
     """{model/mode: median step [ms]} of one child process on ``tree``."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     done = subprocess.run([sys.executable, "-c", CHILD, ",".join(models), ",".join(modes),
-                           str(steps), str(WARMUP)], cwd=cwd, env=env, capture_output=True,
-                          text=True, check=True)
+                           str(steps)], cwd=cwd, env=env, capture_output=True, text=True,
+                          check=True)
     result = json.loads(done.stdout)
     if Path(result["root"]).resolve() != tree.resolve():
         raise RuntimeError(f"the child imported nlsoft_min from {result['root']}, not {tree}")
