@@ -110,8 +110,8 @@ class Problem:
         c = self.config
         Y, X = self.predict(U, state)
         D, _ = horizon_derivatives(self.model, X, c.Nc, mode, c.eps, self.S_list)
-        g, _ = self.terms.gradient_hessian(Y, state.ref, D, None, U, state.u_prev)
-        return self.terms.cost(Y, state.ref, U, state.u_prev), g
+        J, g, _ = self.terms.cost_gradient_hessian(Y, state.ref, D, None, U, state.u_prev)
+        return J, g
 
 
 class IpoptSolver:

@@ -61,14 +61,9 @@ def stencil_jacobians(model, X, eps):
 
 def backprop_jacobians(model, X):
     """dh/dx (n, p) for each call from the backward pass: N*n rows, one pass each way."""
-    N, n, p = len(X), N_OUTPUTS, model.p
-    ones = np.ones((n, 1), dtype=model.dtype)  # (n, 1)
-    rows = np.zeros((N * n, p), dtype=model.dtype)  # (N*n, p), each x_j n times
-    seed = np.zeros((N * n, n), dtype=model.dtype)  # (N*n, n): unit output a times y_scale
-    unit = np.diag(model.y_scale)  # (n, n)
-    for j in range(N):
-        rows[n * j:n * (j + 1)] = np.dot(ones, X[j])
-        seed[n * j:n * (j + 1)] = unit
+    N, n = len(X), N_OUTPUTS
+    rows = np.concatenate(tuple(X[j] for j in range(N) for _ in range(n)))  # (N*n, p): x_j n times
+    seed = np.concatenate((np.diag(model.y_scale),) * N)  # (N*n, n): unit output a times y_scale
     _, _, caches = model.forward_normalised(model.normalise(rows))
     dx_n, _, _ = model.backward_normalised(seed, caches, need_grads=False)
     dx = dx_n / model.x_scale  # (N*n, p) raw-input Jacobian rows
@@ -82,6 +77,8 @@ def _directional(model, X, S_list, eps, Nc):
         d y / dU_c         = [g(x + h_c s_c) - g(x - h_c s_c)] / (2 h_c)
         d2 y / dU_c^2      = [g(x + h_c s_c) - 2 g(x) + g(x - h_c s_c)] / h_c^2
         d2 y / dU_c dU_c'  = [g(++) - g(+-) - g(-+) + g(--)] / (4 h_c h_c')
+    A U_c that does not reach call j (Nc > 1, the first calls) has s_c = 0 there: its
+    rows equal x_j, so its entries come out exactly 0 with no test for it.
     Returns (D (N*n, C), d2 (N*n, C*C)).
     """
     m, n, N, C = M_INPUTS, N_OUTPUTS, len(X), Nc * M_INPUTS
@@ -110,16 +107,11 @@ def _directional(model, X, S_list, eps, Nc):
     for j in range(N):
         base = per_call * j
         g0 = g[base]
-        present = np.max(np.abs(S_list[j]), axis=0) > 0.0  # (C,) does U_c reach call j?
         for c in range(C):
-            if not present[c]:
-                continue
             gp, gm = g[base + 1 + c], g[base + 1 + C + c]
             D[n * j:n * (j + 1), c] = (gp - gm) / (2.0 * h[c])
             d2[n * j:n * (j + 1), c * C + c] = (gp - 2.0 * g0 + gm) / (h[c] * h[c])
         for q, (a, b) in enumerate(pairs):
-            if not (present[a] and present[b]):
-                continue
             r = base + 1 + 2 * C + 4 * q
             mixed = (g[r] - g[r + 1] - g[r + 2] + g[r + 3]) / (4.0 * h[a] * h[b])
             d2[n * j:n * (j + 1), a * C + b] = mixed
@@ -146,10 +138,8 @@ def horizon_derivatives(model, X, Nc: int, mode: str = "stencil", eps: float = E
             D[n * j:n * (j + 1)] = np.dot(theta_t, S_list[j])  # Eq. (first_derivative)
         return D, _directional(model, X, S_list, eps, Nc)[1]
     if mode == "backprop":
-        D = np.zeros((N * n, Nc * M_INPUTS), dtype=model.dtype)
-        for j, J in enumerate(backprop_jacobians(model, X)):
-            D[n * j:n * (j + 1)] = np.dot(J, S_list[j])
-        return D, None
+        return np.concatenate(tuple(np.dot(J, S_list[j])  # Eq. (first_derivative)
+                                    for j, J in enumerate(backprop_jacobians(model, X)))), None
     if mode == "chain":
         return chain_rollout(model, backprop_jacobians(model, X), S_list), None
     raise ValueError(f"derivative mode {mode!r}: choose one of {', '.join(MODES)}")

@@ -120,7 +120,7 @@ def test_gradient_and_hessian_against_central_differences(seed):
     def J(U):
         return terms.cost(model(U), Y_ref, U, u_prev)
 
-    g, H = terms.gradient_hessian(model(U), Y_ref, model.D(U), model.d2(U), U, u_prev)
+    _, g, H = terms.cost_gradient_hessian(model(U), Y_ref, model.D(U), model.d2(U), U, u_prev)
     g_fd = numeric_gradient(J, U, 1e-6)
     err_g = rel(g, g_fd)
     assert err_g <= 1e-6, f"seed {seed}: g rel={err_g:.2e} max_diff={np.max(np.abs(g - g_fd)):.2e}"
@@ -135,8 +135,8 @@ def test_gauss_newton_drops_only_the_second_derivative_term():
     terms, p, U, u_prev, Y_ref, rng = problem(4)
     model = SmoothModel(rng)
     Y, D, d2 = model(U), model.D(U), model.d2(U)
-    _, H_full = terms.gradient_hessian(Y, Y_ref, D, d2, U, u_prev)
-    g_gn, H_gn = terms.gradient_hessian(Y, Y_ref, D, None, U, u_prev)
+    _, _, H_full = terms.cost_gradient_hessian(Y, Y_ref, D, d2, U, u_prev)
+    _, g_gn, H_gn = terms.cost_gradient_hessian(Y, Y_ref, D, None, U, u_prev)
     # The term Gauss-Newton leaves out, written with loops: -2 sum_r (Qbig e)_r d2_r.
     second = np.zeros((C, C))
     for j in range(N1, N2 + 1):
@@ -152,7 +152,7 @@ def test_gauss_newton_drops_only_the_second_derivative_term():
     H_lin = numeric_hessian(J_lin, U, 1e-4)
     err = rel(H_gn, H_lin)
     assert err <= 1e-6, f"H_GN vs FD Hessian of the linearised cost: rel={err:.2e}"
-    g_full, _ = terms.gradient_hessian(Y, Y_ref, D, d2, U, u_prev)
+    _, g_full, _ = terms.cost_gradient_hessian(Y, Y_ref, D, d2, U, u_prev)
     assert np.array_equal(g_gn, g_full)  # the gradient does not depend on d2
 
 
@@ -181,7 +181,7 @@ def test_barrier_hessian_is_diagonal():
     Q0, L0 = np.zeros((n, n)), np.zeros((m, m))
     terms, p, U, u_prev, Y_ref, _ = problem(6, Q=Q0, Lam=L0)
     D = np.random.default_rng(6).normal(size=(N * n, C))  # Q = 0: D does not enter
-    g, H = terms.gradient_hessian(Y_ref, Y_ref, D, None, U, u_prev)
+    _, g, H = terms.cost_gradient_hessian(Y_ref, Y_ref, D, None, U, u_prev)
     r, b, s = np.tile(p["r"], Nc), np.tile(p["b"], Nc), p["s"]
     lower, upper = U - (b - r / 2), (b + r / 2) - U
     assert np.array_equal(H, np.diag(np.diag(H))), f"off-diagonal barrier terms:\n{H}"

@@ -3,10 +3,10 @@
 The block diagram of Fig. pipeline (B), one call of ``step`` per sample:
 
     sensors l_k, reference y_ref(k+1..k+N)
-      -> predict_horizon (N calls of h, Fig. pipeline (C))        y_hat, inputs x_j
-      -> horizon_derivatives (stencil / backprop / chain)         dy_hat/dU, d2y_hat/dU2
-      -> CostTerms.gradient_hessian (Eqs. cost1, cost2)           g, H
-      -> newton_iteration (Eq. NR, damped, line search, limits)   U
+      -> predict_horizon (N calls of h, Fig. pipeline (C))          y_hat, inputs x_j
+      -> horizon_derivatives (stencil / backprop / chain)           dy_hat/dU, d2y_hat/dU2
+      -> CostTerms.cost_gradient_hessian (Eqs. cost, cost1, cost2)  J, g, H
+      -> newton_iteration (Eq. NR, damped, line search, limits)     U
       -> u_k = U_0 to the servos; y_hat_{k+1} = h(u_k, ...) into the alpha queue
 
 It needs nothing but sensors in and commands out, so it drives any plant whose log
@@ -217,14 +217,17 @@ class Controller:
         self.fault = None
         l, ref = _as_array(sensors, self.model.dtype), _as_array(reference, self.model.dtype)
         lo_s, hi_s = c.sensor_range
-        if l is None or l.size != W_SENSORS or not (np.all(l >= lo_s) and np.all(l <= hi_s)):
-            return self._hold("sensors")  # NaN fails the range test too
+        if l is None or l.size != W_SENSORS:
+            return self._hold("sensors")
         l = l.reshape((W_SENSORS,))
+        # Python's all() on the 1-D comparisons: np.all's dispatch cost more than the test.
+        if not (all(l >= lo_s) and all(l <= hi_s)):
+            return self._hold("sensors")  # NaN fails the range test too
         # (N, n) exactly: a transposed (n, N) array has the right size but scrambled rows.
         if ref is None or ref.shape != (c.N, N_OUTPUTS):
             return self._hold("reference")
         ref = ref.reshape((c.N * N_OUTPUTS,))
-        if not (np.all(ref >= self.ref_lo) and np.all(ref <= self.ref_hi)):
+        if not (all(ref >= self.ref_lo) and all(ref <= self.ref_hi)):
             return self._hold("reference")
         U = self.U.copy()  # warm start: the last solution shifted by one move
         for i in range(U.shape[0] - M_INPUTS):
@@ -233,14 +236,13 @@ class Controller:
         y_next = None
         for _ in range(c.iterations):
             Y, X = self._predict(U.reshape((1, U.shape[0])), l)
-            J = self.terms.cost(Y[0], ref, U, self.u_last)
             D, d2 = horizon_derivatives(self.model, X, c.Nc, c.mode, c.eps, self.S_list)
-            g, H = self.terms.gradient_hessian(Y[0], ref, D, d2, U, self.u_last)
+            J, g, H = self.terms.cost_gradient_hessian(Y[0], ref, D, d2, U, self.u_last)
             U, J, best, Yc = newton_iteration(U, J, g, H, self._evaluator(l, ref), self.lo,
                                               self.hi)
             y_next = (Yc[best] if best >= 0 else Y[0])[:N_OUTPUTS]
         u = U[:M_INPUTS]
-        if not (np.all(np.isfinite(U)) and np.all(np.isfinite(y_next))):
+        if not (all(np.isfinite(U)) and all(np.isfinite(y_next))):
             return self._hold("solver")
         self.U = U
         self.l_last = l

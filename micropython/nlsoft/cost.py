@@ -58,14 +58,21 @@ class CostTerms:
         """dU (C,) for U (C,) and the last applied input u_prev (m,)."""
         return np.dot(self.M, U) - np.dot(self.E, u_prev)
 
-    def cost(self, Y_hat, Y_ref, U, u_prev) -> float:
-        """J, Eq. (cost), for one candidate: Y_hat, Y_ref (N*n,) [mm]; U (C,) [rad]."""
+    def _residuals(self, Y_hat, Y_ref, U, u_prev):
+        """What J, g and H share: e and Qbig e (N*n,), dU and Lbig dU (C,), and U's
+        distances to the barrier's poles, lower and upper (C,)."""
         e = Y_ref - Y_hat
         du = self.rate(U, u_prev)
-        lower, upper = U - self.lo, self.hi - U
+        return e, np.dot(self.Qbig, e), du, np.dot(self.Lbig, du), U - self.lo, self.hi - U
+
+    def _J(self, e, Qe, du, Ldu, lower, upper) -> float:
+        """Eq. (cost) from the residuals."""
         barrier = self.s / lower + self.s / upper - self.barrier_zero
-        return float(np.dot(e, np.dot(self.Qbig, e)) + np.dot(du, np.dot(self.Lbig, du))
-                     + np.sum(barrier))
+        return float(np.dot(e, Qe) + np.dot(du, Ldu) + np.sum(barrier))
+
+    def cost(self, Y_hat, Y_ref, U, u_prev) -> float:
+        """J, Eq. (cost), for one candidate: Y_hat, Y_ref (N*n,) [mm]; U (C,) [rad]."""
+        return self._J(*self._residuals(Y_hat, Y_ref, U, u_prev))
 
     def cost_batch(self, Y_hat, Y_ref, U, u_prev):
         """J for B candidates: Y_hat (B, N*n), U (B, C) -> (B,)."""
@@ -76,13 +83,11 @@ class CostTerms:
                                                                  axis=1)
                 + np.sum(barrier, axis=1))
 
-    def gradient_hessian(self, Y_hat, Y_ref, D, d2, U, u_prev):
-        """g (C,), Eq. (cost1), and H (C, C), Eq. (cost2); d2 None gives Gauss-Newton."""
-        e = Y_ref - Y_hat  # (N*n,)
-        Qe = np.dot(self.Qbig, e)  # (N*n,)
-        du = self.rate(U, u_prev)
-        lower, upper = U - self.lo, self.hi - U
-        g = (-2.0 * np.dot(D.T, Qe) + 2.0 * np.dot(self.M.T, np.dot(self.Lbig, du))
+    def cost_gradient_hessian(self, Y_hat, Y_ref, D, d2, U, u_prev):
+        """J, Eq. (cost), g (C,), Eq. (cost1), and H (C, C), Eq. (cost2), of one candidate
+        from one set of residuals; d2 None gives Gauss-Newton."""
+        e, Qe, du, Ldu, lower, upper = self._residuals(Y_hat, Y_ref, U, u_prev)
+        g = (-2.0 * np.dot(D.T, Qe) + 2.0 * np.dot(self.M.T, Ldu)
              - self.s / (lower * lower) + self.s / (upper * upper))
         H = 2.0 * np.dot(D.T, np.dot(self.Qbig, D)) + self.MtLM2
         if d2 is not None:
@@ -90,4 +95,4 @@ class CostTerms:
             H = H - 2.0 * np.dot(d2.T, Qe).reshape((C, C))
         H = H + np.diag(2.0 * self.s / (lower * lower * lower)
                         + 2.0 * self.s / (upper * upper * upper))  # diagonal only
-        return g, H
+        return self._J(e, Qe, du, Ldu, lower, upper), g, H
