@@ -182,12 +182,13 @@ class GRU:
         p = self.params
         H = self.n_hidden
         x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
-        if state is None:
+        if state is None:  # a call from rest, h = 0: W_h* h = 0, so gh is b_h* alone
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
+            gh = np.zeros((x.shape[0], 3 * H), dtype=self.dtype) + p["bias_hh"]  # (B, 3H)
         else:
             h = np.array(state, dtype=self.dtype)  # (B, H)
+            gh = np.dot(h, p["weight_hh"].T) + p["bias_hh"]  # (B, 3H)   W_h* h + b_h*
         gi = np.dot(x, p["weight_ih"].T) + p["bias_ih"]  # (B, 3H)   W_i* x + b_i*
-        gh = np.dot(h, p["weight_hh"].T) + p["bias_hh"]  # (B, 3H)   W_h* h + b_h*
         r = _sigmoid(gi[:, :H] + gh[:, :H])  # (B, H)   (G1)
         z = _sigmoid(gi[:, H : 2 * H] + gh[:, H : 2 * H])  # (B, H)   (G2)
         hn = gh[:, 2 * H :]  # (B, H)   W_hn h + b_hn
@@ -285,14 +286,15 @@ class LSTM:
         p = self.params
         H = self.n_hidden
         x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
-        if state is None:
+        a = np.dot(x, p["weight_ih"].T) + p["bias_ih"]  # (B, 4H)
+        if state is None:  # a call from rest, h = c = 0: W_hh h = 0, so only b_hh is added
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
             c = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
+            a += p["bias_hh"]  # (B, 4H)
         else:
             h = np.array(state[0], dtype=self.dtype)  # (B, H)
             c = np.array(state[1], dtype=self.dtype)  # (B, H)
-        a = np.dot(x, p["weight_ih"].T) + p["bias_ih"]  # (B, 4H)
-        a += np.dot(h, p["weight_hh"].T) + p["bias_hh"]  # (B, 4H)
+            a += np.dot(h, p["weight_hh"].T) + p["bias_hh"]  # (B, 4H)
         i = _sigmoid(a[:, :H])  # (B, H)   (L1)
         f = _sigmoid(a[:, H : 2 * H])  # (B, H)   (L2)
         g = np.tanh(a[:, 2 * H : 3 * H])  # (B, H)   (L3)
