@@ -43,7 +43,7 @@ print("dy_hat_{k+N}/du_k, chain   [mm/rad]:\n", D_ch[-n:])
 # Eqs. (cost), (cost1), (cost2) with the chain derivative (Gauss-Newton Hessian).
 terms = CostTerms(np.diag(cfg.Q), np.diag(cfg.Lam), N, cfg.N1, cfg.N2, Nc, cfg.s,
                   cfg.r_rad, cfg.b_rad)
-J, g, H = terms.cost_gradient_hessian(Y_hat[0], y_ref, D_ch, None, U, u_prev)  # (C,), (C, C)
+J, g, H = terms.cost_gradient_hessian(Y_hat[0], y_ref, D_ch, None, U, u_prev)  # J, (C,), (C, C)
 print(f"J = {J:.4f};  dJ/dU = {g};  d2J/dU2 =\n", H)
 
 # Eq. (NR): (d2J/dU2) dU = -dJ/dU, solved by a written-out Cholesky factorisation.

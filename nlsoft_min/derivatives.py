@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from nlsoft_min.model import M_INPUTS, N_OUTPUTS
-from nlsoft_min.predictor import control_selections
+from nlsoft_min.predictor import control_index, control_selections
 
 MODES = ("stencil", "stencil-shared", "backprop", "chain")
 EPS_DEFAULT = 1e-2  # stencil step, normalised input units (see the module docstring)
@@ -77,8 +77,8 @@ def _directional(model, X, S_list, eps, Nc):
         d y / dU_c         = [g(x + h_c s_c) - g(x - h_c s_c)] / (2 h_c)
         d2 y / dU_c^2      = [g(x + h_c s_c) - 2 g(x) + g(x - h_c s_c)] / h_c^2
         d2 y / dU_c dU_c'  = [g(++) - g(+-) - g(-+) + g(--)] / (4 h_c h_c')
-    A U_c that does not reach call j (Nc > 1, the first calls) has s_c = 0 there: its
-    rows equal x_j, so its entries come out exactly 0 with no test for it.
+    Entries of a U_c that no tau slot of call j holds stay 0. (Computed, they would be
+    only nearly 0: numpy's float32 products can differ between identical rows of a batch.)
     Returns (D (N*n, C), d2 (N*n, C*C)).
     """
     m, n, N, C = M_INPUTS, N_OUTPUTS, len(X), Nc * M_INPUTS
@@ -107,11 +107,16 @@ def _directional(model, X, S_list, eps, Nc):
     for j in range(N):
         base = per_call * j
         g0 = g[base]
+        held = [control_index(j, k, Nc) for k in range(model.n_d)]  # the U blocks in tau_j
         for c in range(C):
+            if c // m not in held:
+                continue
             gp, gm = g[base + 1 + c], g[base + 1 + C + c]
             D[n * j:n * (j + 1), c] = (gp - gm) / (2.0 * h[c])
             d2[n * j:n * (j + 1), c * C + c] = (gp - 2.0 * g0 + gm) / (h[c] * h[c])
         for q, (a, b) in enumerate(pairs):
+            if a // m not in held or b // m not in held:
+                continue
             r = base + 1 + 2 * C + 4 * q
             mixed = (g[r] - g[r + 1] - g[r + 2] + g[r + 3]) / (4.0 * h[a] * h[b])
             d2[n * j:n * (j + 1), a * C + b] = mixed

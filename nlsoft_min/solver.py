@@ -71,23 +71,12 @@ def cholesky_solve(A, g, shift=0.0):
 
 
 def gershgorin(H) -> float:
-    """A bound on |eigenvalues of H|: the largest absolute row sum (at least 1e-12; NaN
-    if H holds one, inf if a sum overflows).
+    """A bound on |eigenvalues of H|: the largest absolute row sum (at least 1e-12).
 
     (The mean of |diag H| is no bound: an indefinite H with a small diagonal, e.g.
-    [[0, 1], [1, 0]], defeated every rung of the damping ladder.) Written out: for the
-    few unknowns of a control step (C = 2 by default) the loop costs less than three
-    reductions' dispatch, and for C < 8 it adds in numpy's order, bit for bit.
+    [[0, 1], [1, 0]], defeated every rung of the damping ladder.)
     """
-    C = H.shape[0]
-    bound = 1e-12
-    for i in range(C):
-        row = abs(H[i, 0])  # (the row sums in H's precision)
-        for j in range(1, C):
-            row = row + abs(H[i, j])
-        if row > bound or row != row:  # a NaN stays
-            bound = float(row)
-    return bound
+    return max(float(np.max(np.sum(np.abs(H), axis=1))), 1e-12)
 
 
 def newton_direction(H, g, scale=None):

@@ -190,6 +190,19 @@ def test_barrier_hessian_is_diagonal():
     assert rel(g, -s / lower**2 + s / upper**2) <= 1e-14
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_J_beside_g_and_H_is_cost_exactly(seed):
+    """cost_gradient_hessian forms J from the residuals g and H use: the same number as
+    cost(), bit for bit, with and without d2 (the controller compares it with the line
+    search's costs)."""
+    terms, p, U, u_prev, Y_ref, rng = problem(seed)
+    model = SmoothModel(rng)
+    J = terms.cost(model(U), Y_ref, U, u_prev)
+    for d2 in (model.d2(U), None):
+        J_ghH, _, _ = terms.cost_gradient_hessian(model(U), Y_ref, model.D(U), d2, U, u_prev)
+        assert J_ghH == J and isinstance(J_ghH, float), (J_ghH, J)
+
+
 def test_cost_batch_equals_cost_per_row():
     terms, p, U, u_prev, Y_ref, rng = problem(7)
     B = 5

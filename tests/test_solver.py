@@ -9,6 +9,7 @@ from nlsoft_min.solver import (
     TIE_TOL,
     TRUST_DAMPING,
     cholesky_solve,
+    gershgorin,
     newton_direction,
     newton_iteration,
     project,
@@ -86,6 +87,30 @@ def test_the_damping_is_added_in_the_matrix_precision():
         x = cholesky_solve(A, g, shift)
         want = cholesky_solve(A + np.float32(shift) * np.eye(3, dtype=np.float32), g)
         assert x.dtype == np.float32 and np.array_equal(x, want), (x, want)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_gershgorin_bounds_every_eigenvalue(dtype):
+    """The damping's scale is no smaller than any |eigenvalue| of H (so the ladder's last
+    rung makes H positive definite), for C up to 12 and entries over six decades, and at
+    least 1e-12."""
+    rng = np.random.default_rng(5)
+    for C in range(1, 13):
+        for _ in range(40):
+            H = (rng.standard_normal((C, C)) * 10.0 ** rng.uniform(-3, 3, (C, C))).astype(dtype)
+            radius = float(np.max(np.abs(np.linalg.eigvals(H.astype(np.float64)))))
+            assert gershgorin(H) >= radius * (1.0 - 1e-5), (C, gershgorin(H), radius)
+    assert gershgorin(np.zeros((2, 2), dtype=dtype)) == 1e-12
+
+
+def test_gershgorin_keeps_a_nan_and_an_inf():
+    """A NaN in any row makes the bound NaN even when a later row sums larger; an inf
+    makes it inf: newton_direction then gives no step."""
+    H = np.diag([1.0, 1e6, 1e9])
+    H[0, 1] = np.nan
+    assert np.isnan(gershgorin(H))
+    H = np.diag([1.0, np.inf, 2.0])
+    assert gershgorin(H) == np.inf
 
 
 def test_newton_direction_is_the_newton_step_for_positive_definite_H():
