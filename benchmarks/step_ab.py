@@ -62,12 +62,18 @@ def load_revision(rev: str, folder: Path) -> str:
                               check=True, capture_output=True, text=True).stdout
         target = package / Path(name).relative_to("nlsoft_min")
         target.parent.mkdir(parents=True, exist_ok=True)
+        # Every nlsoft_min becomes nlsoft_rev, strings too: commands that start a child
+        # process (footprint, golden) then name a package the child cannot import; the
+        # control step, all this script runs, starts none.
         target.write_text(re.sub(r"\bnlsoft_min\b", REV_PACKAGE, text))
     spec = importlib.util.spec_from_file_location(
         REV_PACKAGE, package / "__init__.py", submodule_search_locations=[str(package)])
     module = importlib.util.module_from_spec(spec)
     sys.modules[REV_PACKAGE] = module
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except ImportError as e:
+        raise StepABError(f"--rev {rev}: its nlsoft_min does not import here ({e})") from e
     return REV_PACKAGE
 
 
@@ -88,7 +94,15 @@ def controller(package: str, arch: str, mode: str, start):
     ref = np.tile(y0, (3, 1))
     for _ in range(WARMUP):
         ctl.step(l, ref)
+    _check_no_fault(ctl, package)
     return ctl, l, ref
+
+
+def _check_no_fault(ctl, package: str) -> None:
+    """A controller holding on a fault times the hold path, not the control step."""
+    if ctl.fault is not None:
+        raise StepABError(f"{package}: the controller reports the fault {ctl.fault!r} "
+                          "at the start pose")
 
 
 def block_ms(job, steps: int) -> float:
@@ -99,12 +113,17 @@ def block_ms(job, steps: int) -> float:
         t0 = time.perf_counter()
         ctl.step(l, ref)
         times.append(time.perf_counter() - t0)
+    _check_no_fault(ctl, type(ctl).__module__.split(".")[0])
     return 1e3 * statistics.median(times)
 
 
 def compare(rev: str, models=MODELS, modes=MODES, blocks: int = 40, block_steps: int = 300,
             log=print) -> dict:
     """Paired block ratios of this tree against ``rev`` for every model and mode."""
+    if blocks < 2 or blocks % 2:
+        raise StepABError(f"--blocks {blocks}: need an even number, at least 2")
+    if block_steps < 2:
+        raise StepABError(f"--block-steps {block_steps}: must be at least 2")
     params = PlantParams()
     obs = SoftActuator(params, seed=0).reset()
     start = (obs.sensors, obs.position_mm, params.u_start_rad)
@@ -115,19 +134,25 @@ def compare(rev: str, models=MODELS, modes=MODES, blocks: int = 40, block_steps:
         try:
             other = load_revision(rev, Path(scratch))
             _cells(out, rev, other, models, modes, blocks, block_steps, start, log)
-        except (ImportError, AttributeError, TypeError) as e:
-            raise StepABError(f"--rev {rev}: its nlsoft_min cannot be timed here "
-                              f"({type(e).__name__}: {e})") from e
         finally:
             unload_revision()
     return out
+
+
+def _rev_controller(rev, package, arch, mode, start):
+    """controller() of the revision: an API it lacks is the revision's error, told so."""
+    try:
+        return controller(package, arch, mode, start)
+    except (ImportError, AttributeError, TypeError) as e:
+        raise StepABError(f"--rev {rev}: its nlsoft_min cannot be timed here "
+                          f"({type(e).__name__}: {e})") from e
 
 
 def _cells(out, rev, other, models, modes, blocks, block_steps, start, log) -> None:
     """Fill out["cells"]: the paired blocks of every model and mode."""
     for arch in models:
         for mode in modes:
-            jobs = {rev: controller(other, arch, mode, start),
+            jobs = {rev: _rev_controller(rev, other, arch, mode, start),
                     "this tree": controller("nlsoft_min", arch, mode, start)}
             times = {rev: [], "this tree": []}
             ratios = []
@@ -152,10 +177,6 @@ def main() -> int:
     parser.add_argument("--block-steps", type=int, default=300)
     parser.add_argument("--json", help="write the report here")
     args = parser.parse_args()
-    if args.blocks < 2 or args.blocks % 2:
-        parser.error(f"--blocks {args.blocks}: need an even number, at least 2")
-    if args.block_steps < 2:
-        parser.error(f"--block-steps {args.block_steps}: must be at least 2")
     here = Path(nlsoft_min.__file__).resolve().parent.parent
     if here != ROOT:
         print(f"step_ab: nlsoft_min is imported from {here}, not from this tree {ROOT}: "

@@ -215,7 +215,8 @@ class Controller:
         if l is None or l.size != W_SENSORS:
             return self._hold("sensors")
         l = l.reshape((W_SENSORS,))
-        # Python's all() on the 1-D comparisons: np.all's dispatch cost more than the test.
+        # Python's all() on the 1-D comparisons: on CPython np.all's dispatch cost more
+        # than the test (on ulab, one C call against a loop: not measured, no board).
         if not (all(l >= lo_s) and all(l <= hi_s)):
             return self._hold("sensors")  # NaN fails the range test too
         # (N, n) exactly: a transposed (n, N) array has the right size but scrambled rows.

@@ -318,13 +318,27 @@ def _ctor_args(layer):
     return {"n_in": layer.n_in, "n_hidden": layer.n_hidden}
 
 
-def test_none_state_is_zero_state():
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_none_state_is_zero_state(dtype):
+    """A call from rest skips W_hh h: outputs, new states and caches equal a zero state's."""
     rng = np.random.default_rng(6)
-    x = rng.normal(size=(B, 4))
-    gru, lstm = GRU(4, 3, rng=rng), LSTM(4, 3, rng=rng)
-    zeros = np.zeros((B, 3))
-    np.testing.assert_array_equal(gru.forward(x)[0], gru.forward(x, zeros)[0])
-    np.testing.assert_array_equal(lstm.forward(x)[0], lstm.forward(x, (zeros, zeros))[0])
+    x = rng.normal(size=(B, 4)).astype(dtype)
+    gru, lstm = GRU(4, 3, rng=rng, dtype=dtype), LSTM(4, 3, rng=rng, dtype=dtype)
+    zeros = np.zeros((B, 3), dtype=dtype)
+    for rest, zero in ((gru.forward(x), gru.forward(x, zeros)),
+                       (lstm.forward(x), lstm.forward(x, (zeros, zeros)))):
+        for a, b in zip(_flat(rest), _flat(zero)):
+            assert a.dtype == dtype
+            np.testing.assert_array_equal(a, b)
+
+
+def _flat(value):
+    """The arrays in a nest of tuples, lists and dicts, in a fixed order."""
+    if isinstance(value, dict):
+        return [a for key in sorted(value) for a in _flat(value[key])]
+    if isinstance(value, (tuple, list)):
+        return [a for item in value for a in _flat(item)]
+    return [value] if isinstance(value, np.ndarray) else []
 
 
 def test_forward_keeps_no_state_on_the_layer():

@@ -78,8 +78,9 @@ def _directional(model, X, S_list, eps, Nc):
         d y / dU_c         = [g(x + h_c s_c) - g(x - h_c s_c)] / (2 h_c)
         d2 y / dU_c^2      = [g(x + h_c s_c) - 2 g(x) + g(x - h_c s_c)] / h_c^2
         d2 y / dU_c dU_c'  = [g(++) - g(+-) - g(-+) + g(--)] / (4 h_c h_c')
-    Entries of a U_c that no tau slot of call j holds stay 0. (Computed, they would be
-    only nearly 0: numpy's float32 products can differ between identical rows of a batch.)
+    Entries of a U_c that no tau slot of call j holds (control_index, from which S_j
+    is built) stay 0. (Computed, they would be only nearly 0: numpy's float32
+    products can differ between identical rows of a batch.)
     Returns (D (N*n, C), d2 (N*n, C*C)).
     """
     m, n, N, C = M_INPUTS, N_OUTPUTS, len(X), Nc * M_INPUTS
