@@ -43,22 +43,22 @@ def report(tmp_path_factory):
 
 def layer_macs_per_row(name):
     """Multiply-adds of one call of h on one input row, from ARCHITECTURES: a Dense layer
-    n_in * units; a GRU 3H (n_in + H) and an LSTM 4H (n_in + H) (input and hidden
-    products; the hidden state is zero but still multiplied)."""
+    n_in * units; a GRU 3H n_in and an LSTM 4H n_in (the input products only: a call
+    from rest has h = 0 and skips W_hh h)."""
     spec = ARCHITECTURES[name]
     n_in = spec["n_d"] * M_INPUTS + spec["d_d"] * N_OUTPUTS + W_SENSORS
     total = 0
     gates = {"dense": None, "gru": 3, "lstm": 4}
     for kind, units, _ in spec["layers"]:
-        total += n_in * units if gates[kind] is None else gates[kind] * units * (n_in + units)
+        total += n_in * units if gates[kind] is None else gates[kind] * units * n_in
         n_in = units
     return total
 
 
 def test_layer_macs_by_hand():
     assert layer_macs_per_row("fc") == 26 * 8 + 8 * 3
-    assert layer_macs_per_row("gru") == 3 * 5 * (21 + 5) + 5 * 5 + 5 * 3
-    assert layer_macs_per_row("lstm") == 4 * 5 * (18 + 5) + 5 * 5 + 5 * 3
+    assert layer_macs_per_row("gru") == 3 * 5 * 21 + 5 * 5 + 5 * 3
+    assert layer_macs_per_row("lstm") == 4 * 5 * 18 + 5 * 5 + 5 * 3
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -76,8 +76,8 @@ def test_counted_macs_of_predict_horizon_equal_the_hand_count(name, B):
         Y, _ = predict_horizon(m, U, u_past, y_past, l, N, Nc)
         counts = tally.since(before)
     n_layers = len(ARCHITECTURES[name]["layers"])
-    recurrent = name != "fc"  # a GRU/LSTM layer makes two np.dot calls (x and h)
-    assert counts["dot_calls"] == N * (n_layers + recurrent)
+    assert not m.carry_state  # every call from rest: one np.dot per layer, W_hh h skipped
+    assert counts["dot_calls"] == N * n_layers
     assert counts["dot_macs"] == N * B * layer_macs_per_row(name)
     plain, _ = predict_horizon(model.load_model(ROOT / "weights" / f"{name}.json"), U,
                                u_past, y_past, l, N, Nc)
