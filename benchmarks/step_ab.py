@@ -13,8 +13,8 @@ are stepped in alternating blocks (``--blocks`` each, an even number, ``--block-
 steps per block, which tree goes first alternating too); a block's time is the median of
 its steps, and each pair of adjacent blocks gives one ratio, this tree / the revision.
 The report holds the median of those paired ratios with their quartiles, and each
-tree's median block time. The inputs (weights from this tree's weights/, the twin's
-start from this tree's plant) are the same for both.
+tree's median block time and every block time. The inputs (weights from this tree's
+weights/, the twin's start from this tree's plant) are the same for both.
 """
 
 from __future__ import annotations
@@ -163,7 +163,8 @@ def _cells(out, rev, other, models, modes, blocks, block_steps, start, log) -> N
                 ratios.append(times["this tree"][-1] / times[rev][-1])
             q1, _, q3 = statistics.quantiles(ratios, n=4, method="inclusive")
             cell = {"ratio_median": statistics.median(ratios), "ratio_quartiles": [q1, q3],
-                    "median_block_ms": {name: statistics.median(t) for name, t in times.items()}}
+                    "median_block_ms": {name: statistics.median(t) for name, t in times.items()},
+                    "block_ms": times}  # in the order run: the host's drift shows here
             out["cells"][f"{arch}/{mode}"] = cell
             log(f"{arch + '/' + mode:20s} {rev} {cell['median_block_ms'][rev]:.3f} ms, this "
                 f"tree {cell['median_block_ms']['this tree']:.3f} ms, paired ratio "
