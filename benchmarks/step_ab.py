@@ -28,12 +28,12 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 import nlsoft_min
+from nlsoft_min.experiments import _median_ms
 from nlsoft_min.plant import PlantParams, SoftActuator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -106,15 +106,11 @@ def _check_no_fault(ctl, package: str) -> None:
 
 
 def block_ms(job, steps: int) -> float:
-    """Median time of ``steps`` control steps [ms]."""
+    """Median time of ``steps`` control steps [ms], by bench's timer (this tree's, for both)."""
     ctl, l, ref = job
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        ctl.step(l, ref)
-        times.append(time.perf_counter() - t0)
+    ms = _median_ms(lambda: ctl.step(l, ref), steps)
     _check_no_fault(ctl, type(ctl).__module__.split(".")[0])
-    return 1e3 * statistics.median(times)
+    return ms
 
 
 def compare(rev: str, models=MODELS, modes=MODES, blocks: int = 40, block_steps: int = 300,
