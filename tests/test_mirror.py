@@ -20,6 +20,25 @@ HOST, PORT = ROOT / "nlsoft_min", ROOT / "micropython" / "nlsoft"
 MIRRORED = ("errors", "layers", "model", "predictor", "derivatives", "cost", "solver",
             "controller", "dynamixel", "link")
 PORT_ONLY_MODULES = {"__init__", "backend", "purenp"}  # the array backend
+HOST_ONLY_MODULES = {  # nlsoft_min modules with no port: none of them runs on the board
+    "__init__": "the package's docstring and version",
+    "__main__": "python -m nlsoft_min, the command line",
+    "cli": "the command line",
+    "data": "Step 1 logs and datasets, for training",
+    "excitation": "Step 1 excitation sequences, for logging training data",
+    "train": "Step 2, the backprop trainer",
+    "plant": "the simulated twin",
+    "trajectories": "the host makes the path; deploy writes its points to path.f32, "
+                    "which the board's main.ReferencePath reads",
+    "experiments": "track, table, disturb and bench on the twin",
+    "figures": "matplotlib plots",
+    "files": "the repository's paths and safe writes on the host",
+    "footprint": "measures the port from the host",
+    "golden": "records and replays episodes from the host",
+    "mpvm": "runs the MicroPython WebAssembly build under Node.js",
+    "hil": "the host's side of hardware in the loop: the twin, over the link",
+    "deploy": "copies files onto the board with mpremote",
+}
 HOST_ONLY = {  # nlsoft_min functions that never run on the board, and why
     "layers": {"_uniform": "random initialisation (training)"},
     "model": {
@@ -102,6 +121,13 @@ def test_the_port_has_exactly_the_mirrored_modules():
     port = {p.stem for p in PORT.glob("*.py")}
     assert port - PORT_ONLY_MODULES == set(MIRRORED)
     assert all((HOST / f"{m}.py").is_file() for m in MIRRORED)
+
+
+def test_every_other_module_is_host_only_with_its_reason():
+    """A new nlsoft_min module is either mirrored or says why the board never runs it."""
+    host = {p.stem for p in HOST.glob("*.py")}
+    assert host - set(MIRRORED) == set(HOST_ONLY_MODULES)
+    assert not set(MIRRORED) & set(HOST_ONLY_MODULES)
 
 
 @pytest.mark.parametrize("module", MIRRORED)
