@@ -45,10 +45,11 @@ def stencil_jacobians(model, X, eps):
     h = eps * model.x_scale  # (p,) raw step per input
     rows = np.zeros((N * 2 * p, p), dtype=model.dtype)  # (2pN, p)
     ones = np.ones((2 * p, 1), dtype=model.dtype)  # (2p, 1)
+    h_diag = np.diag(h)  # (p, p)
     for j in range(N):
         base = np.dot(ones, X[j])  # (2p, p) x_j in every row (exact: 1.0 * x)
-        base[:p] += np.diag(h)  # x + eps I
-        base[p:] -= np.diag(h)  # x - eps I
+        base[:p] += h_diag  # x + eps I
+        base[p:] -= h_diag  # x - eps I
         rows[2 * p * j:2 * p * (j + 1)] = base
     g = model.step(rows)[0]  # (2pN, n)
     out = []
@@ -64,7 +65,7 @@ def backprop_jacobians(model, X):
     N, n = len(X), N_OUTPUTS
     rows = np.concatenate(tuple(X[j] for j in range(N) for _ in range(n)))  # (N*n, p): x_j n times
     seed = np.concatenate((np.diag(model.y_scale),) * N)  # (N*n, n): unit output a times y_scale
-    _, _, caches = model.forward_normalised(model.normalise(rows))
+    _, _, caches = model.forward_normalised(model.normalise(rows), None, False)
     dx_n, _, _ = model.backward_normalised(seed, caches, need_grads=False)
     dx = dx_n / model.x_scale  # (N*n, p) raw-input Jacobian rows
     return [dx[n * j:n * (j + 1)] for j in range(N)]

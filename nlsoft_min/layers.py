@@ -18,7 +18,9 @@ Conventions shared by all layers
 - A batch is stored row-wise: ``x`` is (B, n_in), so the paper's ``W x`` is
   computed as ``np.dot(x, W.T)``.
 - ``forward(x, state) -> (y, new_state, cache)``; ``cache`` is a tuple of the
-  arrays that ``backward`` needs.
+  arrays that ``backward`` needs. ``x`` is copied into ``self.dtype`` first, so the
+  cache never aliases a caller's buffer; ``copy=False`` skips that for an x already
+  in ``self.dtype`` that nobody overwrites (the model's own intermediate arrays).
 - ``backward(dy, dstate, cache) -> (dx, dstate_prev, grads)``, where ``dy`` is
   dLoss/dy, ``dstate`` is dLoss/d(new_state) (either may be None, meaning zero)
   and ``grads`` has the keys and shapes of ``params``. When a quantity is both
@@ -108,10 +110,11 @@ class Dense:
             "bias": _uniform(rng, bound, (n_out,), dtype),  # (n_out,)
         }
 
-    def forward(self, x, state=None):
+    def forward(self, x, state=None, copy=True):
         """x (B, n_in) -> (y (B, n_out), None, cache); ``state`` is unused."""
         W, b = self.params["weight"], self.params["bias"]
-        x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
+        if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
+            x = np.array(x, dtype=self.dtype)  # (B, n_in)
         a = np.dot(x, W.T) + b  # (B, n_out)   (D1)
         y = _activate(a, self.activation)  # (B, n_out)   (D2)
         return y, None, (x, a, y)
@@ -124,7 +127,8 @@ class Dense:
         """
         x, a, y = cache
         W = self.params["weight"]
-        dy = np.array(dy, dtype=self.dtype)
+        if getattr(dy, "dtype", None) != self.dtype:  # a list, or another precision
+            dy = np.array(dy, dtype=self.dtype)  # (never changed in place, so not copied)
         da = _activation_backward(dy, a, y, self.activation)  # (B, n_out)   from (D2)
         grads = None
         if need_grads:
@@ -174,14 +178,15 @@ class GRU:
             "bias_hh": _uniform(rng, bound, (3 * H,), dtype),  # (3H,)
         }
 
-    def forward(self, x, state=None):
+    def forward(self, x, state=None, copy=True):
         """x (B, n_in), state h (B, H) or None (zeros) -> (h', h', cache).
 
         The output and the new state are the same array h' (B, H).
         """
         p = self.params
         H = self.n_hidden
-        x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
+        if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
+            x = np.array(x, dtype=self.dtype)  # (B, n_in)
         if state is None:  # a call from rest, h = 0: W_h* h = 0, so gh is b_h* alone
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
             gh = np.zeros((x.shape[0], 3 * H), dtype=self.dtype) + p["bias_hh"]  # (B, 3H)
@@ -281,11 +286,12 @@ class LSTM:
         # bias_ih is set, so the total b_if + b_hf is ~1 as in a single-bias formulation.
         self.params["bias_ih"][H : 2 * H] = 1.0
 
-    def forward(self, x, state=None):
+    def forward(self, x, state=None, copy=True):
         """x (B, n_in), state (h, c) of (B, H) or None (zeros) -> (h', (h', c'), cache)."""
         p = self.params
         H = self.n_hidden
-        x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
+        if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
+            x = np.array(x, dtype=self.dtype)  # (B, n_in)
         a = np.dot(x, p["weight_ih"].T) + p["bias_ih"]  # (B, 4H)
         if state is None:  # a call from rest, h = c = 0: W_hh h = 0, so only b_hh is added
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)

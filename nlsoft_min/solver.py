@@ -23,6 +23,11 @@ import math
 
 import numpy as np
 
+# np.sum and np.max are Python wrappers of these reductions: the same results
+# without the wrapper's cost, about half the call on CPython.
+_sum = np.add.reduce
+_max = np.maximum.reduce
+
 MU_LADDER = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1.0, 1e2)  # Levenberg damping tried in turn
 ALPHAS = (1.0, 0.5, 0.25)  # line-search step sizes, evaluated together
 # Costs closer than this (relative to J) are ties. float32 round-off moves J by ~1e-6 of
@@ -52,7 +57,7 @@ def cholesky_solve(A, g, shift=0.0):
             if i == j:
                 if not acc > 0.0:  # also catches NaN
                     return None
-                L[i, i] = np.sqrt(acc)
+                L[i, i] = math.sqrt(acc)  # float32: sqrt in double, then rounded, is exact
             else:
                 L[i, j] = acc / L[j, j]
     y = np.zeros(C, dtype=A.dtype)  # L y = g
@@ -76,7 +81,7 @@ def gershgorin(H) -> float:
     (The mean of |diag H| is no bound: an indefinite H with a small diagonal, e.g.
     [[0, 1], [1, 0]], defeated every rung of the damping ladder.)
     """
-    return max(float(np.max(np.sum(np.abs(H), axis=1))), 1e-12)
+    return max(float(_max(_sum(np.abs(H), axis=1))), 1e-12)
 
 
 def newton_direction(H, g, scale=None):

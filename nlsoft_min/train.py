@@ -104,8 +104,8 @@ def rollout_loss(model: RecursiveModel, X, Y, starts, K: int, held_sensors=True,
             x[:, a0 + k * n: a0 + (k + 1) * n] = y_hat[:, j - k - 1]
         if held_sensors:
             x[:, l0:] = X[starts, l0:]
-        out, new_states, cache = model.forward_normalised(model.normalise(x),
-                                                          states if model.carry_state else None)
+        out, new_states, cache = model.forward_normalised(
+            model.normalise(x), states if model.carry_state else None, False)
         states = new_states
         y_hat[:, j] = model.y_offset + model.y_scale * out
         if grads:

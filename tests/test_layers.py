@@ -398,3 +398,22 @@ def test_cache_does_not_alias_caller_buffers(kind):
     np.testing.assert_array_equal(got[0], expected[0])
     for name in layer.params:
         np.testing.assert_array_equal(got[2][name], expected[2][name])
+
+
+@pytest.mark.parametrize("kind", ["dense", "gru", "lstm"])
+def test_forward_without_copy_computes_the_same(kind):
+    """copy=False (for the model's own fresh arrays) gives, bit for bit, the output,
+    state and cache of the copying call, and its cache holds the caller's x itself."""
+    rng = np.random.default_rng(9)
+    layer = random_layer(kind, rng)
+    x = rng.normal(size=(B, layer.n_in))
+    state = random_state(kind, layer, rng)
+    for s in (None, state):
+        copied = layer.forward(x, s)
+        shared = layer.forward(x, s, copy=False)
+        arrays = [[y, *state_arrays(kind, new), *cache] for y, new, cache in (copied, shared)]
+        assert len(arrays[0]) == len(arrays[1])
+        for a, b in zip(*arrays):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        assert shared[2][0] is x and copied[2][0] is not x

@@ -27,6 +27,8 @@ difference carries a ``# MP:`` comment.
 
 from nlsoft.backend import FLOAT, np
 
+_sum = np.sum  # MP: ulab has no ufunc.reduce
+
 
 class CostTerms:
     """The constant matrices of J for one configuration (built once, reused every step)."""
@@ -68,7 +70,7 @@ class CostTerms:
     def _J(self, e, Qe, du, Ldu, lower, upper) -> float:
         """Eq. (cost) from the residuals."""
         barrier = self.s / lower + self.s / upper - self.barrier_zero
-        return float(np.dot(e, Qe) + np.dot(du, Ldu) + np.sum(barrier))
+        return float(np.dot(e, Qe) + np.dot(du, Ldu) + _sum(barrier))
 
     def cost(self, Y_hat, Y_ref, U, u_prev) -> float:
         """J, Eq. (cost), for one candidate: Y_hat, Y_ref (N*n,) [mm]; U (C,) [rad]."""
@@ -79,20 +81,20 @@ class CostTerms:
         e = Y_ref - Y_hat  # (B, N*n)
         du = np.dot(U, self.M.T) - np.dot(self.E, u_prev)  # (B, C)
         barrier = self.s / (U - self.lo) + self.s / (self.hi - U) - self.barrier_zero
-        return (np.sum(e * np.dot(e, self.Qbig), axis=1) + np.sum(du * np.dot(du, self.Lbig),
-                                                                 axis=1)
-                + np.sum(barrier, axis=1))
+        return (_sum(e * np.dot(e, self.Qbig), axis=1) + _sum(du * np.dot(du, self.Lbig), axis=1)
+                + _sum(barrier, axis=1))
 
     def cost_gradient_hessian(self, Y_hat, Y_ref, D, d2, U, u_prev):
         """J, Eq. (cost), g (C,), Eq. (cost1), and H (C, C), Eq. (cost2), of one candidate
         from one set of residuals; d2 None gives Gauss-Newton."""
         e, Qe, du, Ldu, lower, upper = self._residuals(Y_hat, Y_ref, U, u_prev)
+        lower2, upper2 = lower * lower, upper * upper  # (C,) each
         g = (-2.0 * np.dot(D.T, Qe) + 2.0 * np.dot(self.M.T, Ldu)
-             - self.s / (lower * lower) + self.s / (upper * upper))
+             - self.s / lower2 + self.s / upper2)
         H = 2.0 * np.dot(D.T, np.dot(self.Qbig, D)) + self.MtLM2
         if d2 is not None:
             C = U.shape[0]
             H = H - 2.0 * np.dot(d2.T, Qe).reshape((C, C))
-        H = H + np.diag(2.0 * self.s / (lower * lower * lower)
-                        + 2.0 * self.s / (upper * upper * upper))  # diagonal only
+        H = H + np.diag(2.0 * self.s / (lower2 * lower)
+                        + 2.0 * self.s / (upper2 * upper))  # diagonal only
         return self._J(e, Qe, du, Ldu, lower, upper), g, H

@@ -77,10 +77,11 @@ class Dense:
             "bias": np.zeros(n_out, dtype=dtype),  # MP: zeros, (n_out,)
         }
 
-    def forward(self, x, state=None):
+    def forward(self, x, state=None, copy=True):
         """x (B, n_in) -> (y (B, n_out), None, cache); ``state`` is unused."""
         W, b = self.params["weight"], self.params["bias"]
-        x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
+        if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
+            x = np.array(x, dtype=self.dtype)  # (B, n_in)
         a = np.dot(x, W.T) + b  # (B, n_out)   (D1)
         y = _activate(a, self.activation)  # (B, n_out)   (D2)
         return y, None, (x, a, y)
@@ -93,7 +94,8 @@ class Dense:
         """
         x, a, y = cache
         W = self.params["weight"]
-        dy = np.array(dy, dtype=self.dtype)
+        if getattr(dy, "dtype", None) != self.dtype:  # a list, or another precision
+            dy = np.array(dy, dtype=self.dtype)  # (never changed in place, so not copied)
         da = _activation_backward(dy, a, y, self.activation)  # (B, n_out)   from (D2)
         grads = None
         if need_grads:
@@ -142,14 +144,15 @@ class GRU:
             "bias_hh": np.zeros(3 * H, dtype=dtype),  # MP: zeros, (3H,)
         }
 
-    def forward(self, x, state=None):
+    def forward(self, x, state=None, copy=True):
         """x (B, n_in), state h (B, H) or None (zeros) -> (h', h', cache).
 
         The output and the new state are the same array h' (B, H).
         """
         p = self.params
         H = self.n_hidden
-        x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
+        if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
+            x = np.array(x, dtype=self.dtype)  # (B, n_in)
         if state is None:  # a call from rest, h = 0: W_h* h = 0, so gh is b_h* alone
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
             gh = np.zeros((x.shape[0], 3 * H), dtype=self.dtype) + p["bias_hh"]  # (B, 3H)
@@ -244,11 +247,12 @@ class LSTM:
         }
         # MP: (the forget-gate bias of 1 is a training initialisation)
 
-    def forward(self, x, state=None):
+    def forward(self, x, state=None, copy=True):
         """x (B, n_in), state (h, c) of (B, H) or None (zeros) -> (h', (h', c'), cache)."""
         p = self.params
         H = self.n_hidden
-        x = np.array(x, dtype=self.dtype)  # (B, n_in), a copy: cache never aliases caller buffers
+        if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
+            x = np.array(x, dtype=self.dtype)  # (B, n_in)
         a = np.dot(x, p["weight_ih"].T) + p["bias_ih"]  # (B, 4H)
         if state is None:  # a call from rest, h = c = 0: W_hh h = 0, so only b_hh is added
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)

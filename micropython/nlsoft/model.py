@@ -94,13 +94,19 @@ class RecursiveModel:
         return 4 * self.n_params
 
     # ---------------------------------------------------------------- forward / backward
-    def forward_normalised(self, x_n, states=None):
-        """h_n on normalised inputs x_n (B, p) -> (out (B, n), new states, caches)."""
+    def forward_normalised(self, x_n, states=None, copy=True):
+        """h_n on normalised inputs x_n (B, p) -> (out (B, n), new states, caches).
+
+        Only the first layer copies its input, and only with ``copy`` (the caches keep
+        it): the others get arrays the layer before made. ``copy=False`` is for an x_n
+        nothing else holds, as ``normalise`` returns.
+        """
         if states is None:
             states = [None] * len(self.layers)
         a, new_states, caches = x_n, [], []
         for layer, state in zip(self.layers, states):
-            a, new_state, cache = layer.forward(a, state)
+            a, new_state, cache = layer.forward(a, state, copy)
+            copy = False
             new_states.append(new_state)
             caches.append(cache)
         return a, new_states, caches
@@ -120,8 +126,10 @@ class RecursiveModel:
         return d, d_prev, grads
 
     def normalise(self, x):
-        """Raw inputs (B, p) -> x_n (B, p)."""
-        return (np.array(x, dtype=self.dtype) - self.x_offset) / self.x_scale
+        """Raw inputs (B, p) -> x_n (B, p), a new array in the model's dtype."""
+        if getattr(x, "dtype", None) != self.dtype:  # a list, or another precision
+            x = np.array(x, dtype=self.dtype)
+        return (x - self.x_offset) / self.x_scale
 
     def step(self, x, states=None):
         """One call of h on raw inputs x (B, p) -> (y_hat (B, n) [mm], new states).
@@ -132,7 +140,7 @@ class RecursiveModel:
         """
         if not self.carry_state:
             states = None
-        out, new_states, _ = self.forward_normalised(self.normalise(x), states)
+        out, new_states, _ = self.forward_normalised(self.normalise(x), states, False)
         return self.y_offset + self.y_scale * out, new_states
 
     # ---------------------------------------------------------------- parameters
