@@ -16,7 +16,7 @@ import warnings
 import numpy as np
 import pytest
 
-from nlsoft_min.layers import ACTIVATIONS, GRU, LSTM, Dense, make_layer, n_params
+from nlsoft_min.layers import ACTIVATIONS, GRU, LSTM, Dense, as_dtype, make_layer, n_params
 
 STEP = 1e-6  # central-difference step
 TOL = 1e-6  # bound on rel (see module docstring)
@@ -400,20 +400,50 @@ def test_cache_does_not_alias_caller_buffers(kind):
         np.testing.assert_array_equal(got[2][name], expected[2][name])
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.dtype("float64"), "float64", np.float32,
+                                   np.dtype("float32")])
+def test_as_dtype_converts_all_but_an_array_of_the_dtype(dtype):
+    """An array of the dtype comes back itself; a list, nested lists or an array of
+    another precision come back as a new array of the dtype (a dtype given as a type,
+    a dtype object or a name alike: numpy takes None for float64)."""
+    x = np.arange(6.0).reshape((2, 3)) / 3.0
+    own = x.astype(dtype)
+    assert as_dtype(own, dtype) is own
+    for given in (x.tolist(), x.astype(np.float16), [0.5, 1.5]):
+        got = as_dtype(given, dtype)
+        assert isinstance(got, np.ndarray) and got.dtype == dtype and got is not given
+        np.testing.assert_array_equal(got, np.array(given, dtype=dtype))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("kind", ["dense", "gru", "lstm"])
-def test_forward_without_copy_computes_the_same(kind):
-    """copy=False (for the model's own fresh arrays) gives, bit for bit, the output,
-    state and cache of the copying call, and its cache holds the caller's x itself."""
+def test_forward_without_copy_computes_the_same(kind, dtype):
+    """The copying call converts a float64 x into the layer's dtype; copy=False, for an
+    x already in it (the model's own fresh arrays), gives the same output, state and
+    cache bit for bit, and its cache holds that x itself. Dense.backward takes dy as a
+    list or in another precision as it takes dy in its dtype."""
     rng = np.random.default_rng(9)
-    layer = random_layer(kind, rng)
-    x = rng.normal(size=(B, layer.n_in))
+    if kind == "dense":
+        layer = Dense(5, 4, activation="tanh", rng=rng, dtype=dtype)
+    else:
+        layer = make_layer(kind, n_in=5, n_hidden=4, rng=rng, dtype=dtype)
+    x64 = rng.normal(size=(B, layer.n_in))
+    x = x64.astype(dtype)
     state = random_state(kind, layer, rng)
     for s in (None, state):
-        copied = layer.forward(x, s)
+        copied = layer.forward(x64, s)
         shared = layer.forward(x, s, copy=False)
         arrays = [[y, *state_arrays(kind, new), *cache] for y, new, cache in (copied, shared)]
         assert len(arrays[0]) == len(arrays[1])
         for a, b in zip(*arrays):
-            assert a.dtype == b.dtype
+            assert a.dtype == b.dtype == dtype
             np.testing.assert_array_equal(a, b)
-        assert shared[2][0] is x and copied[2][0] is not x
+        assert shared[2][0] is x and copied[2][0] is not x64
+    if kind == "dense":
+        dy = rng.normal(size=(B, layer.n_out))
+        expected = layer.backward(dy.astype(dtype), None, shared[2])
+        for given in (dy.tolist(), dy):
+            got = layer.backward(given, None, shared[2])
+            for a, b in [(got[0], expected[0])] + [(got[2][k], expected[2][k]) for k in got[2]]:
+                assert a.dtype == dtype
+                np.testing.assert_array_equal(a, b)

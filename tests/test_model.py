@@ -58,6 +58,31 @@ def test_predict_applies_normalisation(arch):
     assert np.max(np.abs(y - expected)) < 1e-12
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("arch", list(ARCHITECTURES))
+def test_only_the_callers_input_is_copied(arch, dtype):
+    """normalise returns a new array in the model's dtype, from a list, a float64 array
+    or one of its own dtype; forward_normalised copies the first layer's input unless
+    copy=False, and each later layer caches the output of the layer before (no copy)."""
+    model = _model(arch).astype(dtype)
+    x = np.random.default_rng(2).normal(size=(4, model.p))
+    own = x.astype(dtype)
+    expected = (own - model.x_offset) / model.x_scale
+    for given in (x.tolist(), x, own):
+        x_n = model.normalise(given)
+        assert x_n is not given and x_n.dtype == dtype
+        np.testing.assert_array_equal(x_n, expected)
+    for copy in (True, False):
+        out, _, caches = model.forward_normalised(expected, None, copy)
+        assert (caches[0][0] is expected) == (not copy)
+        after_dense = [i for i in range(1, len(model.layers))
+                       if model.layers[i - 1].kind == "dense"]
+        assert after_dense  # every architecture has a Dense before its last layer
+        for i in after_dense:  # a Dense cache is (x, a, y): y is what the next layer got
+            assert caches[i][0] is caches[i - 1][2]
+    np.testing.assert_array_equal(model.step(own)[0], model.y_offset + model.y_scale * out)
+
+
 @pytest.mark.parametrize("arch", list(ARCHITECTURES))
 def test_round_trip_is_exact_and_float32_close(arch, tmp_path):
     model = _model(arch)

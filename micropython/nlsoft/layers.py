@@ -43,6 +43,14 @@ def _activation_backward(dy, a, y, activation):
     return dy  # "linear"
 
 
+def as_dtype(x, dtype):
+    """x itself if it is an array of ``dtype``, else x converted (a list, another
+    precision): for inputs that are only read, where a copy would be wasted."""
+    if getattr(x, "dtype", None) is None or x.dtype != dtype:
+        return np.array(x, dtype=dtype)
+    return x
+
+
 class Dense:
     """Fully connected layer (``torch.nn.Linear`` followed by an activation).
 
@@ -94,8 +102,7 @@ class Dense:
         """
         x, a, y = cache
         W = self.params["weight"]
-        if getattr(dy, "dtype", None) != self.dtype:  # a list, or another precision
-            dy = np.array(dy, dtype=self.dtype)  # (never changed in place, so not copied)
+        dy = as_dtype(dy, self.dtype)  # only read: an array of the dtype is not copied
         da = _activation_backward(dy, a, y, self.activation)  # (B, n_out)   from (D2)
         grads = None
         if need_grads:

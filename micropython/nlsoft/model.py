@@ -11,7 +11,7 @@ import json
 
 from nlsoft.backend import FLOAT, np
 from nlsoft.errors import InputError
-from nlsoft.layers import make_layer, n_params
+from nlsoft.layers import as_dtype, make_layer, n_params
 
 M_INPUTS, N_OUTPUTS, W_SENSORS = 2, 3, 11  # m, n, w of the paper
 FORMAT = "nlsoft-min-weights"
@@ -98,8 +98,9 @@ class RecursiveModel:
         """h_n on normalised inputs x_n (B, p) -> (out (B, n), new states, caches).
 
         Only the first layer copies its input, and only with ``copy`` (the caches keep
-        it): the others get arrays the layer before made. ``copy=False`` is for an x_n
-        nothing else holds, as ``normalise`` returns.
+        it): the others get arrays the layer before made, so a GRU's or LSTM's new state
+        h' is also the next layer's cached input (neither is changed in place).
+        ``copy=False`` is for an x_n nothing else holds, as ``normalise`` returns.
         """
         if states is None:
             states = [None] * len(self.layers)
@@ -127,9 +128,7 @@ class RecursiveModel:
 
     def normalise(self, x):
         """Raw inputs (B, p) -> x_n (B, p), a new array in the model's dtype."""
-        if getattr(x, "dtype", None) != self.dtype:  # a list, or another precision
-            x = np.array(x, dtype=self.dtype)
-        return (x - self.x_offset) / self.x_scale
+        return (as_dtype(x, self.dtype) - self.x_offset) / self.x_scale
 
     def step(self, x, states=None):
         """One call of h on raw inputs x (B, p) -> (y_hat (B, n) [mm], new states).
