@@ -70,6 +70,8 @@ LONG_COMMANDS = {
     "nlsoft-min golden record": "11.5 s: records twelve closed-loop episodes",
     "nlsoft-min golden verify": ">60 s: every golden episode replayed in every runtime",
     "nlsoft-min golden verify --json report.json": ">60 s: as `nlsoft-min golden verify`",
+    "nlsoft-min golden verify --json benchmarks/results/golden_verify.json":
+        ">60 s: as `nlsoft-min golden verify`",
     "nlsoft-min golden verify tests/golden/lstm_*.json":
         ">60 s: 15 min 0 s on the AMD EPYC host, other jobs beside: the LSTM's 4 episodes",
     "nlsoft-min hil --simulate-device --rate 0":

@@ -218,15 +218,21 @@ def test_stencil_first_and_second_derivatives(arch, source, Nc, mode):
 @pytest.mark.parametrize("arch", list(ARCHITECTURES))
 @pytest.mark.parametrize("mode", ["stencil", "stencil-shared"])
 def test_float32_stencil_stays_close_to_float64(arch, mode):
-    """What the ESP32 runs: the first derivative in float32 with the default eps."""
+    """What the ESP32 runs: first and second derivatives in float32 with the default eps.
+
+    The second derivative's round-off grows as 1/eps^2: with eps = 1e-2 the shipped
+    LSTM's was 0.11 off (relative), which is what set the default eps.
+    """
     model, U, X, S, _ = setup(arch, "shipped", 2)
     m32 = model.astype(np.float32)
     X32 = [x.astype(np.float32) for x in X]
-    D64, _ = horizon_derivatives(model, X, 2, mode)
+    D64, d2_64 = horizon_derivatives(model, X, 2, mode)
     D32, d2_32 = horizon_derivatives(m32, X32, 2, mode, EPS_DEFAULT)
     assert D32.dtype == np.float32 and d2_32.dtype == np.float32
     err = rel(D32.astype(np.float64), D64)
     assert err <= 1e-3, f"{arch} {mode}: float32 vs float64 D, rel={err:.2e}"
+    err2 = rel(d2_32.astype(np.float64), d2_64)
+    assert err2 <= 2e-2, f"{arch} {mode}: float32 vs float64 d2, rel={err2:.2e}"
 
 
 def test_unknown_mode_is_refused():

@@ -10,9 +10,11 @@ Four modes, from the paper's to the exact one:
   and the second-order stencil for d2 y_hat_j / dU^2 along the same summed directions.
   Like the paper it ignores that alpha carries earlier predictions (no chain through
   the recursion). eps is taken in normalised input units (x_scale times eps in raw
-  units), one value for every input whatever its unit, and 1e-2 by default: large
-  enough that float32 round-off (~1e-7 / eps) stays far below the derivative, small
-  enough that the O(eps^2) truncation error is ~1e-5 relative.
+  units), one value for every input whatever its unit, and 3e-2 by default, set by the
+  second derivative in float32 (the board's precision): its round-off grows as
+  ~1e-7 / eps^2, its truncation error as eps^2. Against 1e-2, 3e-2 cut the float32
+  error of the shipped models' second derivatives about tenfold, and moved tracking in
+  float64 by at most 0.05 mm (docs/controller.md, benchmarks/stencil_eps.py).
 "stencil-shared": the same first and second derivatives from one shared set of
   evaluations, g(x), g(x +/- h s_c), g(x +/- h s_c +/- h s_c'), along the summed
   directions s_c only (the paper's "both derivatives with shared operations").
@@ -37,7 +39,7 @@ from nlsoft.predictor import control_index, control_selections
 
 
 MODES = ("stencil", "stencil-shared", "backprop", "chain")
-EPS_DEFAULT = 1e-2  # stencil step, normalised input units (see the module docstring)
+EPS_DEFAULT = 3e-2  # stencil step, normalised input units (see the module docstring)
 
 
 def stencil_jacobians(model, X, eps):
