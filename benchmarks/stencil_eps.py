@@ -14,7 +14,9 @@ Nc = 1):
 - "float32": the stencil derivatives in float32 against the same in float64;
 - "truncation": the float64 stencil derivatives against the exact ones: dy/dU from the
   backward pass, d2y/dU2 by central differences (step FD_STEP) of that exact dy/dU.
-Each is max |a - b| / max |b| over all entries and points, per derivative.
+Each is max |a - b| / max |b| over the entries of one point, per derivative, and the
+largest of that over the points. Both stencil modes take d2y/dU2 from the same shared
+evaluations (derivatives._directional), so their d2 columns agree; their dy/dU differ.
 FC's and the GRU's ReLU layers have kinks: where a stencil straddles one, its
 "truncation" error is no truncation error and does not shrink with eps; the LSTM has
 none. ``--track`` also closes the loop on the twin with each model, stencil mode and
@@ -32,9 +34,11 @@ from pathlib import Path
 import numpy as np
 
 from nlsoft_min import golden
+from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.derivatives import backprop_jacobians, horizon_derivatives
 from nlsoft_min.experiments import rmse_mm, run_path
-from nlsoft_min.model import load_model
+from nlsoft_min.model import N_OUTPUTS, load_model
+from nlsoft_min.predictor import predict_horizon
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = ("fc", "gru", "lstm")
@@ -53,21 +57,26 @@ def rel(a, b) -> float:
 
 
 def operating_points(name: str):
-    """(controller, U (1, C), l) before every POINT_EVERY-th step of the golden episode."""
+    """(controller, X) before every POINT_EVERY-th step of the golden episode: the
+    controller in the recorded state, X the N inputs x_j (1, p) of h around the recorded
+    command (U = u_k, Nc = 1) with the sensors l_k of that step."""
     doc = golden.read(ROOT / "tests" / "golden" / f"{name}_chain.json")
     points = []
     for k in range(0, doc["steps"], POINT_EVERY):
         ctl = golden.controller(doc)
         golden.set_recorded_state(ctl, doc, k)
-        U = np.array([doc["u_rad"][k]])  # (1, C), Nc = 1
-        points.append((ctl, U, np.array(doc["sensors"][k])))
+        U = np.array([doc["u_rad"][k]])  # (1, C)
+        sensors = np.array(doc["sensors"][k])  # (w,)
+        _, X = predict_horizon(ctl.model, U, ctl.u_past, ctl.y_past, sensors, ctl.config.N,
+                               ctl.config.Nc)
+        points.append((ctl, X))
     return points
 
 
 def exact_derivatives(model, X, S_list):
     """dy/dU (N*n, C) through tau from the backward pass, and d2y/dU2 (N*n, C*C) by
     central differences of it along each S_j column."""
-    n, C = 3, S_list[0].shape[1]
+    n, C = N_OUTPUTS, S_list[0].shape[1]
     D = np.concatenate([np.dot(J, S_list[j])
                         for j, J in enumerate(backprop_jacobians(model, X))])
     d2 = np.zeros((len(X) * n, C, C))
@@ -88,8 +97,7 @@ def errors(name: str) -> dict:
     out = {mode: {str(eps): {"float32": {"D": 0.0, "d2": 0.0},
                              "truncation": {"D": 0.0, "d2": 0.0}} for eps in EPS}
            for mode in STENCIL_MODES}
-    for ctl, U, l in operating_points(name):
-        _, X = ctl._predict(U, l)
+    for ctl, X in operating_points(name):
         S_list, Nc = ctl.S_list, ctl.config.Nc
         D_ex, d2_ex = exact_derivatives(model, X, S_list)
         X32 = [x.astype(np.float32) for x in X]
@@ -108,9 +116,7 @@ def errors(name: str) -> dict:
 
 
 def tracking(name: str, log) -> dict:
-    """{mode: {eps: {path: [RMSE of seed 0, seed 1]}}} [mm]."""
-    from nlsoft_min.controller import ControllerConfig
-
+    """{mode: {eps: {path: [RMSE [mm] of each plant seed of SEEDS]}}}."""
     model = load_model(ROOT / "weights" / f"{name}.json")
     out = {}
     for mode in STENCIL_MODES:
@@ -131,10 +137,11 @@ def main(argv=None) -> int:
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
     args = parser.parse_args(argv)
     t0 = time.time()
-    result = {"eps": list(EPS), "point_every": POINT_EVERY, "fd_step": FD_STEP,
-              "errors": {}, "tracking": {}}
+    result = {"eps": list(EPS), "point_every_steps": POINT_EVERY, "fd_step_rad": FD_STEP,
+              "track_eps": list(TRACK_EPS), "paths": list(PATHS), "seeds": list(SEEDS),
+              "errors": {}, "tracking_rmse_mm": {}}
     for name in args.models:
-        result["errors"][name] = errors(name)
+        result["errors"][name] = errors(name)  # relative, dimensionless
         for mode in STENCIL_MODES:
             for eps in EPS:
                 cell = result["errors"][name][mode][str(eps)]
@@ -143,7 +150,7 @@ def main(argv=None) -> int:
                       f"{cell['truncation']['D']:.1e} d2 {cell['truncation']['d2']:.1e}",
                       flush=True)
         if args.track:
-            result["tracking"][name] = tracking(name, lambda s: print(s, flush=True))
+            result["tracking_rmse_mm"][name] = tracking(name, lambda s: print(s, flush=True))
     result["seconds"] = time.time() - t0
     Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.json} ({result['seconds']:.0f} s)")

@@ -14,7 +14,7 @@ Four modes, from the paper's to the exact one:
   second derivative in float32 (the board's precision): its round-off grows as
   ~1e-7 / eps^2, its truncation error as eps^2. Against 1e-2, 3e-2 cut the float32
   error of the shipped models' second derivatives about tenfold, and moved tracking in
-  float64 by at most 0.05 mm (docs/controller.md, benchmarks/stencil_eps.py).
+  float64 by at most 0.052 mm (docs/controller.md, benchmarks/stencil_eps.py).
 "stencil-shared": the same first and second derivatives from one shared set of
   evaluations, g(x), g(x +/- h s_c), g(x +/- h s_c +/- h s_c'), along the summed
   directions s_c only (the paper's "both derivatives with shared operations").

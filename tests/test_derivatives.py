@@ -226,7 +226,7 @@ def test_float32_stencil_stays_close_to_float64(arch, mode):
     model, U, X, S, _ = setup(arch, "shipped", 2)
     m32 = model.astype(np.float32)
     X32 = [x.astype(np.float32) for x in X]
-    D64, d2_64 = horizon_derivatives(model, X, 2, mode)
+    D64, d2_64 = horizon_derivatives(model, X, 2, mode, EPS_DEFAULT)
     D32, d2_32 = horizon_derivatives(m32, X32, 2, mode, EPS_DEFAULT)
     assert D32.dtype == np.float32 and d2_32.dtype == np.float32
     err = rel(D32.astype(np.float64), D64)
