@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 import nlsoft_min
-from nlsoft_min.experiments import _median_ms
+from nlsoft_min.experiments import median_ms
 from nlsoft_min.plant import PlantParams, SoftActuator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -108,7 +108,7 @@ def _check_no_fault(ctl, package: str) -> None:
 def block_ms(job, steps: int) -> float:
     """Median time of ``steps`` control steps [ms], by bench's timer (this tree's, for both)."""
     ctl, l, ref = job
-    ms = _median_ms(lambda: ctl.step(l, ref), steps)
+    ms = median_ms(lambda: ctl.step(l, ref), steps)
     _check_no_fault(ctl, type(ctl).__module__.split(".")[0])
     return ms
 

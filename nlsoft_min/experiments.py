@@ -330,7 +330,7 @@ def _check_commands(run, config) -> None:
         raise RuntimeError("controller emitted a NaN or out-of-limit command")
 
 
-def _median_ms(fn, repeats: int) -> float:
+def median_ms(fn, repeats: int) -> float:
     """Median wall time of ``fn()`` over ``repeats`` calls [ms]."""
     times = np.zeros(repeats)
     for i in range(repeats):
@@ -365,14 +365,14 @@ def bench(model, N: int = 3, steps: int = 5000, seed: int = 0, sweep=range(1, 11
         return [np.dot(t, S[j]) for j, t in enumerate(stencil_jacobians(model, X, config.eps))]
 
     out = {"model": model.architecture, "n_params": model.n_params, "N": N, "steps": steps,
-           "prediction_ms": _median_ms(
+           "prediction_ms": median_ms(
                lambda: predict_horizon(model, U, ctl.u_past, ctl.y_past, l, N, Nc), steps),
-           "first_derivative_ms": _median_ms(first_stencil, steps),
-           "first_derivative_backprop_ms": _median_ms(
+           "first_derivative_ms": median_ms(first_stencil, steps),
+           "first_derivative_backprop_ms": median_ms(
                lambda: horizon_derivatives(model, X, Nc, "backprop", config.eps, S), steps),
-           "both_shared_ms": _median_ms(
+           "both_shared_ms": median_ms(
                lambda: horizon_derivatives(model, X, Nc, "stencil-shared", config.eps, S), steps),
-           "first_and_second_ms": _median_ms(
+           "first_and_second_ms": median_ms(
                lambda: horizon_derivatives(model, X, Nc, "stencil", config.eps, S), steps),
            "step_ms": {}, "step_ms_vs_N": {}}
     for mode in MODES:
@@ -389,4 +389,4 @@ def _step_ms(model, N, mode, l, y0, u0, steps) -> float:
     ctl = Controller(model, ControllerConfig(N=N, mode=mode))
     ctl.reset(u0, y0)
     ref = np.tile(y0, (N, 1))
-    return _median_ms(lambda: ctl.step(l, ref), steps)
+    return median_ms(lambda: ctl.step(l, ref), steps)
