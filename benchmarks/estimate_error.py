@@ -51,8 +51,10 @@ def band_rms_mm(e, dt_s: float) -> list:
             for lo, hi in BANDS_HZ]
 
 
-def decompose(model, path: str, seed: int) -> dict:
-    run = run_path(model, path, seed)
+def decompose(model, path: str, seed: int, config=None, params=None) -> dict:
+    """The figures above for one closed-loop run (ControllerConfig() unless ``config``,
+    PlantParams() unless ``params``)."""
+    run = run_path(model, path, seed, params, config)
     start = int(round(RAMP_S / run["dt_s"]))
     y, y_hat = run["position_mm"][start:], run["y_hat_mm"][start:]
     ref = run["reference_mm"][start:]
