@@ -101,7 +101,7 @@ ULAB_FORMULA = (f"sum over new arrays of ({ULAB_HEADER_BYTES} + {GC_BLOCK_BYTES}
 
 COUNT_KEYS = ("dot_calls", "dot_macs", "elementwise_calls", "elementwise_elements",
               "other_calls", "other_elements", "index_calls", "index_elements", "new_arrays",
-              "views", "scalars", "ulab_bytes")
+              "views", "scalars", "ulab_bytes", "ulab_dot_bytes")
 COUNT_MEANINGS = {
     "dot_calls": "np.dot calls",
     "dot_macs": "multiply-adds in np.dot: m*k*n for (m, k) x (k, n)",
@@ -118,6 +118,8 @@ COUNT_MEANINGS = {
              "which ulab does through a view)",
     "scalars": "floats read out of arrays or returned by reductions",
     "ulab_bytes": f"estimated ulab heap: {ULAB_FORMULA}",
+    "ulab_dot_bytes": "the part of ulab_bytes that np.dot's results take: ulab's dot(m1, m2) "
+                      "has no out= argument, so no buffer made once can hold them",
 }
 
 
@@ -207,17 +209,21 @@ class Tally:
         for key, value in amounts.items():
             self.counts[key] += int(value)
 
-    def made(self, result, inputs=()):
-        """Account for what a call returned: a view of an input, a new array or a float."""
+    def made(self, result, inputs=()) -> int:
+        """Account for what a call returned: a view of an input, a new array or a float.
+        Returns the ulab bytes it added."""
         if isinstance(result, np.ndarray):
             if any(isinstance(x, np.ndarray) and np.shares_memory(result, x) for x in inputs):
                 self.add(views=1, ulab_bytes=ULAB_HEADER_BYTES)
-            else:
-                item = 1 if result.dtype == np.bool_ else ULAB_FLOAT_BYTES
-                blocks = -(-item * result.size // GC_BLOCK_BYTES)
-                self.add(new_arrays=1, ulab_bytes=ULAB_HEADER_BYTES + GC_BLOCK_BYTES * blocks)
-        elif isinstance(result, (float, np.floating)):
+                return ULAB_HEADER_BYTES
+            item = 1 if result.dtype == np.bool_ else ULAB_FLOAT_BYTES
+            size = ULAB_HEADER_BYTES + GC_BLOCK_BYTES * -(-item * result.size // GC_BLOCK_BYTES)
+            self.add(new_arrays=1, ulab_bytes=size)
+            return size
+        if isinstance(result, (float, np.floating)):
             self.add(scalars=1, ulab_bytes=BOXED_FLOAT_BYTES)
+            return BOXED_FLOAT_BYTES
+        return 0
 
 
 def _plain(value):
@@ -311,7 +317,7 @@ def _dot(a, b):
     result = np.dot(a, b)
     tally = _CountingArray.tally
     tally.add(dot_calls=1, dot_macs=np.size(a) * (np.size(b) // np.shape(b)[0]))
-    tally.made(result)
+    tally.add(ulab_dot_bytes=tally.made(result))
     return _counting(result)
 
 
@@ -610,19 +616,20 @@ def table(doc) -> str:
                  for n, modes in doc["models"].items()),
              f"per control step, N = {doc['settings']['N']}; heap goal "
              f"{doc['settings']['heap_goal_per_step_bytes'] / 1024:g} kB; MP = MicroPython "
-             "(purenp), est. = ulab estimate",
-             f"{'model':6}{'mode':16}{'MP heap':>10}{'est.':>8}{'MP ctl':>9}{'MP':>8}"
+             "(purenp), est. = ulab estimate, by dot = its np.dot results",
+             f"{'model':6}{'mode':16}{'MP heap':>10}{'est.':>8}{'by dot':>8}{'MP ctl':>9}{'MP':>8}"
              f"{'port':>7}{'host':>7}{'dot':>6}{'MACs':>8}{'other':>7}{'elem.':>7}"
              f"{'elements':>9}",
-             f"{'':22}{'[kB]':>10}{'[kB]':>8}{'[kB]':>9}{'[ms]':>8}{'[ms]':>7}{'[ms]':>7}"
-             f"{'calls':>6}{'':>8}{'calls':>7}{'calls':>7}"]
+             f"{'':22}{'[kB]':>10}{'[kB]':>8}{'[kB]':>8}{'[kB]':>9}{'[ms]':>8}{'[ms]':>7}"
+             f"{'[ms]':>7}{'calls':>6}{'':>8}{'calls':>7}{'calls':>7}"]
     for name, modes in doc["models"].items():
         for mode, r in modes.items():
             c = r["counts"]
             live = r["micropython_controller_live_bytes"]
             lines.append(
                 f"{name:6}{mode:16}{r['micropython_heap_per_step_bytes'] / 1024:10.0f}"
-                f"{r['ulab_heap_per_step_estimate_bytes'] / 1024:8.1f}{live / 1024:9.1f}"
+                f"{r['ulab_heap_per_step_estimate_bytes'] / 1024:8.1f}"
+                f"{c['ulab_dot_bytes'] / 1024:8.1f}{live / 1024:9.1f}"
                 f"{r['micropython_step_ms']:8.1f}{r['cpython_port_numpy_step_ms']:7.2f}"
                 f"{r['cpython_nlsoft_min_step_ms']:7.2f}{c['dot_calls']:6d}{c['dot_macs']:8d}"
                 f"{c['other_calls']:7d}{c['elementwise_calls']:7d}"
