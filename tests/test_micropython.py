@@ -62,6 +62,12 @@ Z = np.zeros((2, 3)) + v
 D = np.zeros((3, 4))
 D[1:3, 1:3] = np.ones((2, 2)) * 3.0
 D[:, ::3] = -1.0
+E = A - v  # the in-place operators of the layers and the model, with a row broadcast
+E /= v + 1.0
+E *= 0.5
+E += v
+E -= 0.25
+E /= 2.0
 out = {
     "scalars": (A * 2.5 - 0.5 + 1.5).tolist(), "sdiv": (A / 4.0).tolist(),
     "sdiv0": [repr(x) for x in (np.array([1.0, -1.0, 0.0]) / 0.0).tolist()],
@@ -83,6 +89,7 @@ out = {
     "cat": np.concatenate((v, v)).tolist(), "cat2": np.concatenate((A, A)).tolist(),
     "reshape": A.reshape((3, 2)).tolist(), "B": B.tolist(), "C": C.tolist(), "Z": Z.tolist(),
     "rows": A[1:, :2].tolist(), "el": A[1, 2], "neg_idx": v[-1], "shape": list(A[:, 1].shape),
+    "E": E.tolist(),
 }
 print(json.dumps(out))
 '''

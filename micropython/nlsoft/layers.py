@@ -18,7 +18,10 @@ def _sigmoid(a):
     a < -709 in float64, a < -88 in float32) and needs only ``tanh``, which ulab
     has. Its absolute error is about one machine epsilon.
     """
-    return 0.5 + 0.5 * np.tanh(0.5 * a)
+    y = np.tanh(0.5 * a)
+    y *= 0.5  # in place: the step allocates no more arrays than it must
+    y += 0.5
+    return y
 
 
 def _activate(a, activation):
@@ -90,7 +93,8 @@ class Dense:
         W, b = self.params["weight"], self.params["bias"]
         if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
             x = np.array(x, dtype=self.dtype)  # (B, n_in)
-        a = np.dot(x, W.T) + b  # (B, n_out)   (D1)
+        a = np.dot(x, W.T)  # (B, n_out)   (D1), then b in place
+        a += b
         y = _activate(a, self.activation)  # (B, n_out)   (D2)
         return y, None, (x, a, y)
 
@@ -162,16 +166,20 @@ class GRU:
             x = np.array(x, dtype=self.dtype)  # (B, n_in)
         if state is None:  # a call from rest, h = 0: W_h* h = 0, so gh is b_h* alone
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
-            gh = np.zeros((x.shape[0], 3 * H), dtype=self.dtype) + p["bias_hh"]  # (B, 3H)
+            gh = np.zeros((x.shape[0], 3 * H), dtype=self.dtype)  # (B, 3H)
+            gh += p["bias_hh"]
         else:
             h = np.array(state, dtype=self.dtype)  # (B, H)
-            gh = np.dot(h, p["weight_hh"].T) + p["bias_hh"]  # (B, 3H)   W_h* h + b_h*
-        gi = np.dot(x, p["weight_ih"].T) + p["bias_ih"]  # (B, 3H)   W_i* x + b_i*
+            gh = np.dot(h, p["weight_hh"].T)  # (B, 3H)   W_h* h + b_h*
+            gh += p["bias_hh"]
+        gi = np.dot(x, p["weight_ih"].T)  # (B, 3H)   W_i* x + b_i*
+        gi += p["bias_ih"]
         r = _sigmoid(gi[:, :H] + gh[:, :H])  # (B, H)   (G1)
         z = _sigmoid(gi[:, H : 2 * H] + gh[:, H : 2 * H])  # (B, H)   (G2)
         hn = gh[:, 2 * H :]  # (B, H)   W_hn h + b_hn
         n = np.tanh(gi[:, 2 * H :] + r * hn)  # (B, H)   (G3)
-        h_new = (1.0 - z) * n + z * h  # (B, H)   (G4)
+        h_new = (1.0 - z) * n  # (B, H)   (G4)
+        h_new += z * h
         return h_new, h_new, (x, h, r, z, n, hn)
 
     def backward(self, dy, dstate, cache, need_grads=True):
@@ -260,7 +268,8 @@ class LSTM:
         H = self.n_hidden
         if copy:  # the cache must not alias a caller's buffer; a fresh x may skip it
             x = np.array(x, dtype=self.dtype)  # (B, n_in)
-        a = np.dot(x, p["weight_ih"].T) + p["bias_ih"]  # (B, 4H)
+        a = np.dot(x, p["weight_ih"].T)  # (B, 4H)
+        a += p["bias_ih"]
         if state is None:  # a call from rest, h = c = 0: W_hh h = 0, so only b_hh is added
             h = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
             c = np.zeros((x.shape[0], H), dtype=self.dtype)  # (B, H)
@@ -273,7 +282,8 @@ class LSTM:
         f = _sigmoid(a[:, H : 2 * H])  # (B, H)   (L2)
         g = np.tanh(a[:, 2 * H : 3 * H])  # (B, H)   (L3)
         o = _sigmoid(a[:, 3 * H :])  # (B, H)   (L4)
-        c_new = f * c + i * g  # (B, H)   (L5)
+        c_new = f * c  # (B, H)   (L5)
+        c_new += i * g
         tc = np.tanh(c_new)  # (B, H)   tanh(c') in (L6)
         h_new = o * tc  # (B, H)   (L6)
         return h_new, (h_new, c_new), (x, h, c, i, f, g, o, tc)

@@ -128,7 +128,9 @@ class RecursiveModel:
 
     def normalise(self, x):
         """Raw inputs (B, p) -> x_n (B, p), a new array in the model's dtype."""
-        return (as_dtype(x, self.dtype) - self.x_offset) / self.x_scale
+        x_n = as_dtype(x, self.dtype) - self.x_offset  # (B, p)
+        x_n /= self.x_scale
+        return x_n
 
     def step(self, x, states=None):
         """One call of h on raw inputs x (B, p) -> (y_hat (B, n) [mm], new states).
@@ -140,7 +142,9 @@ class RecursiveModel:
         if not self.carry_state:
             states = None
         out, new_states, _ = self.forward_normalised(self.normalise(x), states, False)
-        return self.y_offset + self.y_scale * out, new_states
+        y_hat = self.y_scale * out  # (B, n) [mm]
+        y_hat += self.y_offset
+        return y_hat, new_states
 
     # ---------------------------------------------------------------- parameters
     def set_normalisation(self, x_offset, x_scale, y_offset, y_scale):

@@ -257,6 +257,11 @@ class ndarray:
         self._assign(result)
         return self
 
+    def __itruediv__(self, other):
+        result = self.__truediv__(other)
+        self._assign(result)
+        return self
+
     def _assign(self, result):
         if result.shape != self.shape:
             raise ValueError("in-place result shape %r differs from %r"
