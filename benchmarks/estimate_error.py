@@ -3,10 +3,12 @@
 Run from the repository root: ``python3 benchmarks/estimate_error.py --json OUT``
 (options: ``--weights W``, ``--path P``, ``--seeds S ...``).
 
-The controller sees only the sensors, so the true position y can be no closer to the
-reference r than its own estimate y_hat is to y, plus what it leaves between y_hat and
-r. Per closed-loop run of ``nlsoft-min track`` (the defaults, after the 1 s ramp, RMSE of
-the Euclidean error [mm]) this script reports:
+The controller sees only the sensors and steers its estimate y_hat towards the
+reference r, so by the triangle inequality (for the RMS over a run, too) the true
+position y is at least |y_hat - y| - |y_hat - r| from r: where the controller follows
+its estimate closely, the estimate's error is what is left. The two can cancel in part,
+so |y - r| may come out below |y_hat - y|. Per closed-loop run of ``nlsoft-min track``
+(the defaults, after the 1 s ramp, RMSE of the Euclidean error [mm]) this script reports:
 
 - ``true_vs_reference_mm``: |y - r|, the figure of Table 1;
 - ``estimate_vs_true_mm``: |y_hat - y|, how well the model knows where the tip is;

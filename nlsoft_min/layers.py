@@ -204,9 +204,9 @@ class GRU:
             gh += p["bias_hh"]
         else:
             h = np.array(state, dtype=self.dtype)  # (B, H)
-            gh = np.dot(h, p["weight_hh"].T)  # (B, 3H)   W_h* h + b_h*
+            gh = np.dot(h, p["weight_hh"].T)  # (B, 3H)   W_h* h, then b_h* in place
             gh += p["bias_hh"]
-        gi = np.dot(x, p["weight_ih"].T)  # (B, 3H)   W_i* x + b_i*
+        gi = np.dot(x, p["weight_ih"].T)  # (B, 3H)   W_i* x, then b_i* in place
         gi += p["bias_ih"]
         r = _sigmoid(gi[:, :H] + gh[:, :H])  # (B, H)   (G1)
         z = _sigmoid(gi[:, H : 2 * H] + gh[:, H : 2 * H])  # (B, H)   (G2)

@@ -103,7 +103,7 @@ def test_counting_rules_on_small_arrays():
     data = {(4, 3): 12, (3, 2): 6, (4, 2): 8, (3,): 3}  # elements of the new arrays
     blocks = sum(math.ceil(4 * size / 16) for size in data.values())
     assert k["ulab_bytes"] == 48 * (4 + 2) + 16 * blocks + 16
-    assert k["ulab_dot_bytes"] == 48 + 16 * math.ceil(4 * 8 / 16)  # c, (4, 2) float32
+    assert k["ulab_dot_bytes"] == 48 + 16 * math.ceil(4 * 8 / 16)  # c, (4, 2), counted at float32
     assert d.shape == (4, 2) and s == 0.0 and isinstance(c, np.ndarray)
     assert module.np is np  # restored
 

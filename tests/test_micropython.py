@@ -62,7 +62,8 @@ Z = np.zeros((2, 3)) + v
 D = np.zeros((3, 4))
 D[1:3, 1:3] = np.ones((2, 2)) * 3.0
 D[:, ::3] = -1.0
-E = A - v  # the in-place operators of the layers and the model, with a row broadcast
+E = A - v  # the in-place operators of the layers and the model (under MicroPython, *= and /=
+# fall back to * and / and rebind E: it dispatches only __iadd__ and __isub__)
 E /= v + 1.0
 E *= 0.5
 E += v
