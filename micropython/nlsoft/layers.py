@@ -19,7 +19,7 @@ def _sigmoid(a):
     has. Its absolute error is about one machine epsilon.
     """
     y = np.tanh(0.5 * a)
-    y *= 0.5  # in place: the step allocates no more arrays than it must
+    y *= 0.5  # in place, as the layers below: no temporary array per operation
     y += 0.5
     return y
 
