@@ -28,8 +28,6 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from nlsoft_min import golden
 
 GROUPS = {"none": (), "estimates": ("y_past", "y_hat"),
@@ -39,15 +37,7 @@ TOLERANCE_RAD = 1e-3  # the issue's float32 bound
 
 def split(doc, synced) -> dict:
     """Replay ``doc`` in float64 and float32, syncing the state attributes ``synced``."""
-    c64, c32 = golden.controller(doc, np.float64), golden.controller(doc, np.float32)
-    du, dy = [], []
-    for k, l_k in enumerate(doc["sensors"]):
-        for name in synced:
-            value = getattr(c64, name)
-            setattr(c32, name, None if value is None else np.array(value, dtype=np.float32))
-        ref = golden.window(doc["reference_mm"], k, c64.config.N)
-        du.append(float(np.max(np.abs(c64.step(l_k, ref) - c32.step(l_k, ref)))))
-        dy.append(float(np.max(np.abs(c64.y_hat - c32.y_hat))))
+    du, dy = golden.float32_side_by_side(doc, synced)
     over = [k for k, d in enumerate(du) if d > TOLERANCE_RAD]
     return {"max_abs_du_rad": max(du), "max_abs_dy_hat_mm": max(dy),
             "first_step_over_tolerance": over[0] if over else None}

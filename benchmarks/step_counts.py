@@ -12,7 +12,6 @@ which is what makes them a measure of a change where the host's timings wander.
 
 import argparse
 import json
-import statistics
 import sys
 from pathlib import Path
 
@@ -40,13 +39,8 @@ def count_step(name: str, mode: str, N: int) -> dict:
         ref = np.tile(obs.position_mm, (N, 1))  # (N, n) hold the start position
         for _ in range(WARMUP):
             ctl.step(obs.sensors, ref)
-        per_step = []
-        for _ in range(STEPS):
-            before = dict(tally.counts)
-            ctl.step(obs.sensors, ref)
-            per_step.append(tally.since(before))
-    return {key: statistics.median_low([s[key] for s in per_step])
-            for key in footprint.COUNT_KEYS}
+        return footprint.median_counts(tally, lambda k: ctl.step(obs.sensors, ref), WARMUP,
+                                       STEPS)
 
 
 def main():

@@ -362,18 +362,28 @@ def instrumented(modules=HOST_MODULES):
         _CountingArray.tally = Tally()
 
 
+def median_counts(tally, step, first: int, count: int) -> dict:
+    """Median per COUNT_KEYS of what ``step(k)`` adds to ``tally``, for k = first ..
+    first + count - 1 (one control step each)."""
+    per_step = []
+    for k in range(first, first + count):
+        before = dict(tally.counts)
+        step(k)
+        per_step.append(tally.since(before))
+    return {key: statistics.median_low([s[key] for s in per_step]) for key in COUNT_KEYS}
+
+
 def count_steps(modules, controller_module, model_module, job) -> dict:
     """Median per COUNT_KEYS over the job's measured steps, after its warm-up."""
     with instrumented(modules) as tally:
         ctl = make_controller(controller_module, model_module, job)
+
+        def step(k):
+            ctl.step(job["sensors"][k], job["windows"][k])
+
         for k in range(job["warmup"]):
-            ctl.step(job["sensors"][k], job["windows"][k])
-        per_step = []
-        for k in range(job["warmup"], job["warmup"] + job["steps"]):
-            before = dict(tally.counts)
-            ctl.step(job["sensors"][k], job["windows"][k])
-            per_step.append(tally.since(before))
-    return {key: statistics.median_low([s[key] for s in per_step]) for key in COUNT_KEYS}
+            step(k)
+        return median_counts(tally, step, job["warmup"], job["steps"])
 
 
 def port_main() -> None:

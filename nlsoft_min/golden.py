@@ -260,25 +260,33 @@ def step_deviation(doc, steps: int | None = None) -> float:
     return worst
 
 
+def float32_side_by_side(doc, synced=CONTROLLER_STATE, steps: int | None = None):
+    """Per step, max |u_float32 - u_float64| [rad] and max |y_hat_float32 - y_hat_float64|
+    [mm]: a float64 and a float32 controller on the recorded inputs, the float32 one
+    handed the float64 one's ``synced`` state attributes (rounded to float32) before each
+    step. Returns two lists."""
+    c64, c32 = controller(doc, np.float64), controller(doc, np.float32)
+    du, dy = [], []
+    for k, l_k in enumerate(doc["sensors"][:steps]):
+        for name in synced:
+            value = getattr(c64, name)
+            setattr(c32, name, None if value is None else np.array(value, dtype=np.float32))
+        ref = window(doc["reference_mm"], k, c64.config.N)
+        du.append(float(np.max(np.abs(c32.step(l_k, ref) - c64.step(l_k, ref)))))
+        dy.append(float(np.max(np.abs(c32.y_hat - c64.y_hat))))
+    return du, dy
+
+
 def float32_step_deviation(doc, steps: int | None = None) -> float:
     """max |u_float32 - u_float64| [rad] of single control steps from the same history.
 
-    A float64 and a float32 controller run side by side on the recorded inputs; before
-    each step the float32 one is handed the float64 one's state (rounded to float32), so
-    the difference is what float32 arithmetic does to one step, not the divergence of
+    ``float32_side_by_side`` with the whole state handed over before each step, so the
+    difference is what float32 arithmetic does to one step, not the divergence of
     two runs that a discontinuous solver (line search, Levenberg ladder, relu kinks in a
     stencil) can grow from any perturbation; ``replay(doc, dtype=np.float32)`` measures
     that one.
     """
-    c64, c32 = controller(doc, np.float64), controller(doc, np.float32)
-    worst = 0.0
-    for k, l_k in enumerate(doc["sensors"][:steps]):
-        for name in CONTROLLER_STATE:
-            value = getattr(c64, name)
-            setattr(c32, name, None if value is None else np.array(value, dtype=np.float32))
-        ref = window(doc["reference_mm"], k, c64.config.N)
-        worst = max(worst, float(np.max(np.abs(c32.step(l_k, ref) - c64.step(l_k, ref)))))
-    return worst
+    return max(float32_side_by_side(doc, CONTROLLER_STATE, steps)[0], default=0.0)
 
 
 def settings(config_doc) -> dict:
