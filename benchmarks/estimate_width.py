@@ -17,7 +17,9 @@ model ``nlsoft-min train`` writes, without the cross-validation. H = 5 is the sh
 GRU's shape. Each model then tracks the Eight, the Pringle and the Line for every seed
 and every Λ in ``--Lam`` (``ControllerConfig()`` otherwise), and ``estimate_error.decompose``
 splits each run's error into the estimate's and the following's (RMSE after the ramp).
-``--plant`` changes the twin of the closed-loop runs only, not that of the data.
+``--plant`` changes the twin of the closed-loop runs only, ``--data-plant`` that of the
+data set only (e.g. both ``sensor_noise=0`` and ``sensor_drift=0``: is it the sensors'
+noise that holds the estimate back?).
 """
 
 from __future__ import annotations
@@ -48,11 +50,14 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--plant", action="append", default=[], metavar="KEY=VALUE",
                     help="a twin parameter of the closed-loop runs (repeatable)")
+    ap.add_argument("--data-plant", action="append", default=[], metavar="KEY=VALUE",
+                    help="a twin parameter of the data set's plants (repeatable)")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args()
     params = plant_params(args.plant)
+    data_params = plant_params(args.data_plant)
     t0 = time.perf_counter()
-    dataset = data.collect(SHIPPED_DATA["repeats"], SHIPPED_DATA["seed"],
+    dataset = data.collect(SHIPPED_DATA["repeats"], SHIPPED_DATA["seed"], data_params,
                            max_load_g=SHIPPED_DATA["max_load_g"])
     shipped = load_model(ROOT / "weights" / "gru.json")
     X, Y, t_index = data.windows(dataset, shipped.n_d, shipped.d_d)
@@ -81,6 +86,7 @@ def main() -> None:
     print(f"{wall_s:.0f} s in all")
     if args.json:
         doc = {"data": SHIPPED_DATA, "seed": seed, "seeds": args.seeds, "plant": args.plant,
+               "data_plant": args.data_plant,
                "wall_s": wall_s, "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
 

@@ -1,0 +1,107 @@
+"""How well could any regressor read the position from what the controller sees? (issue 3)
+
+Run from the repository root: ``python3 benchmarks/sensor_information.py --json OUT``
+(options: ``--train-repeats R``, ``--test-repeats R``, ``--features D ...``).
+
+Table 1's goal of 1 mm needs a running estimate closer than 1 mm (estimate_error.py).
+The controller has the sensors l_t and the commands it sent; the models also feed back
+their own past predictions, which carry nothing the first two did not. This script
+fits a regressor far larger than the paper's networks to exactly that information and
+asks how close it gets to y_{t+1} on plants it has not seen:
+
+    features x_t = [l_t, u_t, u_{t-1}, u_{t-2}, u_{t-4}, ..., u_{t-128}]   (COMMAND_LAGS)
+    y_hat_{t+1} = W [tanh(A z_t + c), z_t, 1],   z_t = x_t standardised
+
+with A (D, features) and c drawn once (seed 0; random features) and W by ridge
+regression (RIDGE). The training plants are ``data.collect(R, TRAIN_SEED)``, the test
+plants ``data.collect(R, TEST_SEED)``: other excitations, other noise and drift, no
+loads. Each twin variant changes the sensors of both: the defaults, no drift, no white
+noise, neither. Reported: the RMSE of the Euclidean error on the test plants [mm], per
+variant and D. It is not a bound (a better regressor could do better), but a model of
+under 2.3 kB has far less to work with than D = 1000 random features.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nlsoft_min import data
+from nlsoft_min.experiments import plant_params
+
+COMMAND_LAGS = (0, 1, 2, 4, 8, 16, 32, 64, 128)  # samples back; 128 = 1.07 s at 120 Hz
+RIDGE = 1e-2  # ridge weight on the standardised features
+TRAIN_SEED, TEST_SEED = 11, 12  # the collect() seeds, neither is a shipped data set's
+VARIANTS = {  # twin parameters (plant_params overrides) of both data sets
+    "default sensors": [],
+    "no drift": ["sensor_drift=0"],
+    "no white noise": ["sensor_noise=0"],
+    "neither": ["sensor_drift=0", "sensor_noise=0"],
+}
+
+
+def features(dataset: data.Dataset):
+    """(x_t, y_{t+1}) of every sample t with COMMAND_LAGS of history in its episode."""
+    xs, ys = [], []
+    for a, b in dataset.episodes():
+        t = np.arange(a + max(COMMAND_LAGS), b - 1)  # (M,)
+        lagged = [dataset.u_rad[t - lag] for lag in COMMAND_LAGS]  # each (M, m)
+        xs.append(np.concatenate([dataset.sensors[t]] + lagged, axis=1))
+        ys.append(dataset.position_mm[t + 1])
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def fit_and_test(train, test, D: int) -> float:
+    """Test RMSE [mm] of the random-feature ridge regressor with D tanh features."""
+    (X, Y), (Xt, Yt) = train, test
+    mean, std = X.mean(axis=0), X.std(axis=0) + 1e-12
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(X.shape[1], D)) / np.sqrt(X.shape[1])  # (features, D)
+    c = rng.uniform(-1.0, 1.0, D)  # (D,)
+
+    def phi(x):
+        z = (x - mean) / std
+        return np.concatenate([np.tanh(np.dot(z, A) + c), z, np.ones((len(z), 1))], axis=1)
+
+    G, b = 0.0, 0.0  # normal equations, summed in blocks to bound the memory
+    for rows in np.array_split(np.arange(len(X)), max(1, len(X) // 20000)):
+        P = phi(X[rows])
+        G, b = G + np.dot(P.T, P), b + np.dot(P.T, Y[rows])
+    W = np.linalg.solve(G + RIDGE * np.eye(len(G)), b)
+    e = np.dot(phi(Xt), W) - Yt  # (M_test, n)
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--train-repeats", type=int, default=40)
+    ap.add_argument("--test-repeats", type=int, default=8)
+    ap.add_argument("--features", type=int, nargs="+", default=[0, 50, 200, 1000],
+                    help="numbers D of random tanh features (0: linear regression)")
+    ap.add_argument("--json", help="write the report here")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    rows = []
+    for name, overrides in VARIANTS.items():
+        params = plant_params(overrides)
+        train = features(data.collect(args.train_repeats, TRAIN_SEED, params))
+        test = features(data.collect(args.test_repeats, TEST_SEED, params))
+        rmse = {D: fit_and_test(train, test, D) for D in args.features}
+        rows.append({"variant": name, "plant": overrides, "test_rmse_mm": rmse})
+        print(f"{name}: test RMSE [mm] " + ", ".join(f"D = {D} {v:.3f}" for D, v in rmse.items()),
+              flush=True)
+    wall_s = time.perf_counter() - t0
+    print(f"{wall_s:.0f} s in all")
+    if args.json:
+        doc = {"command_lags": COMMAND_LAGS, "ridge": RIDGE, "train_seed": TRAIN_SEED,
+               "test_seed": TEST_SEED, "train_repeats": args.train_repeats,
+               "test_repeats": args.test_repeats, "wall_s": wall_s, "rows": rows}
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
