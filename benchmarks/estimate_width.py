@@ -2,9 +2,9 @@
 
 Run from the repository root: ``python3 benchmarks/estimate_width.py --json OUT``
 (options: ``--units H ...``, ``--Lam L ...``, ``--seeds S ...``, ``--plant KEY=VALUE``
-as for ``nlsoft-min track``, e.g. ``--plant sensor_noise=0``; needs threadpoolctl,
-benchmarks/requirements.txt, through scaling.py). The defaults took 169 s on the AMD EPYC
-host of 2026-12-24.
+as for ``nlsoft-min track``, e.g. ``--plant sensor_noise=0``, and ``--data-plant
+KEY=VALUE``; needs threadpoolctl, benchmarks/requirements.txt, through scaling.py).
+The defaults took 169 s on the AMD EPYC host of 2026-12-24.
 
 Table 1's goal of 1 mm needs a running estimate closer than 1 mm to the true position
 (estimate_error.py: the controller sees only the sensors). This script asks whether the

@@ -13,12 +13,19 @@ asks how close it gets to y_{t+1} on plants it has not seen:
     y_hat_{t+1} = W [tanh(A z_t + c), z_t, 1],   z_t = x_t standardised
 
 with A (D, features) and c drawn once (seed 0; random features) and W by ridge
-regression (RIDGE). The training plants are ``data.collect(R, TRAIN_SEED)``, the test
-plants ``data.collect(R, TEST_SEED)``: other excitations, other noise and drift, no
-loads. Each twin variant changes the sensors of both: the defaults, no drift, no white
-noise, neither. Reported: the RMSE of the Euclidean error on the test plants [mm], per
-variant and D. It is not a bound (a better regressor could do better), but a model of
-under 2.3 kB has far less to work with than D = 1000 random features.
+regression (RIDGE), fitted on every sample of ``data.collect(R, TRAIN_SEED)``. The test
+repeats, ``data.collect(R, TEST_SEED)``, have other noise, drift and random stage 3 of
+the excitation, but stages 1 and 2 are the same in every repeat (excitation.py), so
+only stage 3 is scored, from COMMAND_LAGS[-1] samples after its start (the whole
+command history then unseen in training) to its end, before the return ramp. No loads.
+Each twin variant changes the sensors of both data sets: the defaults, no drift, no
+white noise, neither. Reported: the RMSE of the Euclidean error on those test samples
+[mm], per variant and D. It is not a bound (a better regressor could do better); it is
+scored open loop, on the excitation, not on Table 1's paths in closed loop. Beside it,
+the shipped models (``--weights``) run freely over each test repeat as the controller's
+estimator does (train.free_run_l2: alpha from their own predictions, sensors read
+afresh), scored on the same samples; they were trained on the default sensors, with
+loads.
 """
 
 from __future__ import annotations
@@ -30,12 +37,19 @@ from pathlib import Path
 
 import numpy as np
 
-from nlsoft_min import data
+from nlsoft_min import data, load_model
+from nlsoft_min.excitation import STAGE1_SWEEP_S, STAGE2_S, STAGE3_S
 from nlsoft_min.experiments import plant_params
+from nlsoft_min.plant import DT_S
+from nlsoft_min.train import rollout_loss
+
+ROOT = Path(__file__).resolve().parent.parent
 
 COMMAND_LAGS = (0, 1, 2, 4, 8, 16, 32, 64, 128)  # samples back; 128 = 1.07 s at 120 Hz
 RIDGE = 1e-2  # ridge weight on the standardised features
 TRAIN_SEED, TEST_SEED = 11, 12  # the collect() seeds, neither is a shipped data set's
+STAGE3_START = int(round((2 * STAGE1_SWEEP_S + STAGE2_S) / DT_S))  # sample in a repeat
+STAGE3_STOP = STAGE3_START + int(round(STAGE3_S / DT_S))
 VARIANTS = {  # twin parameters (plant_params overrides) of both data sets
     "default sensors": [],
     "no drift": ["sensor_drift=0"],
@@ -44,11 +58,12 @@ VARIANTS = {  # twin parameters (plant_params overrides) of both data sets
 }
 
 
-def features(dataset: data.Dataset):
-    """(x_t, y_{t+1}) of every sample t with COMMAND_LAGS of history in its episode."""
+def features(dataset: data.Dataset, first: int = max(COMMAND_LAGS), stop: int | None = None):
+    """(x_t, y_{t+1}) of the samples t = first .. stop-1 of each episode (all of them
+    with COMMAND_LAGS of history and a next sample by default)."""
     xs, ys = [], []
     for a, b in dataset.episodes():
-        t = np.arange(a + max(COMMAND_LAGS), b - 1)  # (M,)
+        t = np.arange(a + first, min(b - 1, b if stop is None else a + stop))  # (M,)
         lagged = [dataset.u_rad[t - lag] for lag in COMMAND_LAGS]  # each (M, m)
         xs.append(np.concatenate([dataset.sensors[t]] + lagged, axis=1))
         ys.append(dataset.position_mm[t + 1])
@@ -76,29 +91,55 @@ def fit_and_test(train, test, D: int) -> float:
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
 
+def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int) -> float:
+    """RMSE [mm] of ``model`` run freely over each episode, on its samples first .. stop-1."""
+    X, Y, t_index = data.windows(dataset, model.n_d, model.d_d)
+    starts = np.array([a for a, _ in dataset.episodes()])
+    k = t_index - starts[np.searchsorted(starts, t_index, side="right") - 1]  # (M,) in episode
+    edges = np.concatenate([[0], np.nonzero(np.diff(t_index) != 1)[0] + 1, [len(t_index)]])
+    errors = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        _, y_hat, _ = rollout_loss(model, X, Y, np.array([a]), b - a, held_sensors=False)
+        e = y_hat[0] - Y[a:b]  # (b-a, n)
+        errors.append(e[(k[a:b] >= first) & (k[a:b] < stop)])
+    e = np.concatenate(errors)
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-repeats", type=int, default=40)
     ap.add_argument("--test-repeats", type=int, default=8)
     ap.add_argument("--features", type=int, nargs="+", default=[0, 50, 200, 1000],
                     help="numbers D of random tanh features (0: linear regression)")
+    ap.add_argument("--weights", nargs="*",
+                    default=[str(ROOT / "weights" / f"{m}.json") for m in ("fc", "gru", "lstm")],
+                    help="models to run freely over the test repeats")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args()
+    models = {Path(w).stem: load_model(w) for w in args.weights}
     t0 = time.perf_counter()
     rows = []
     for name, overrides in VARIANTS.items():
         params = plant_params(overrides)
         train = features(data.collect(args.train_repeats, TRAIN_SEED, params))
-        test = features(data.collect(args.test_repeats, TEST_SEED, params))
+        test_data = data.collect(args.test_repeats, TEST_SEED, params)
+        first = STAGE3_START + max(COMMAND_LAGS)
+        test = features(test_data, first, STAGE3_STOP)
         rmse = {D: fit_and_test(train, test, D) for D in args.features}
-        rows.append({"variant": name, "plant": overrides, "test_rmse_mm": rmse})
-        print(f"{name}: test RMSE [mm] " + ", ".join(f"D = {D} {v:.3f}" for D, v in rmse.items()),
+        free = {key: free_run_rmse(m, test_data, first, STAGE3_STOP) for key, m in models.items()}
+        rows.append({"variant": name, "plant": overrides, "test_rmse_mm": rmse,
+                     "free_run_rmse_mm": free})
+        print(f"{name}: test RMSE [mm] " + ", ".join(f"D = {D} {v:.3f}" for D, v in rmse.items())
+              + "; free run " + ", ".join(f"{key} {v:.3f}" for key, v in free.items()),
               flush=True)
     wall_s = time.perf_counter() - t0
     print(f"{wall_s:.0f} s in all")
     if args.json:
         doc = {"command_lags": COMMAND_LAGS, "ridge": RIDGE, "train_seed": TRAIN_SEED,
-               "test_seed": TEST_SEED, "train_repeats": args.train_repeats,
+               "test_seed": TEST_SEED,
+               "test_samples_of_each_repeat": [STAGE3_START + max(COMMAND_LAGS), STAGE3_STOP],
+               "train_repeats": args.train_repeats,
                "test_repeats": args.test_repeats, "wall_s": wall_s, "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
 
