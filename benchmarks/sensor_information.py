@@ -25,7 +25,10 @@ scored open loop, on the excitation, not on Table 1's paths in closed loop. Besi
 the shipped models (``--weights``) run freely over each test repeat as the controller's
 estimator does (train.free_run_l2: alpha from their own predictions, sensors read
 afresh), scored on the same samples; they were trained on the default sensors, with
-loads.
+loads. With ``--closed-loop W`` the model W also tracks Table 1's paths (the
+defaults of ``nlsoft-min track``, each variant's twin), and the largest reader, fed the
+same sensors and commands, is scored on those runs beside W's own estimate, after the
+ramp and the lags: whether the information for a 1 mm estimate is there on the paths.
 """
 
 from __future__ import annotations
@@ -36,12 +39,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from estimate_error import rms_mm
 
 from nlsoft_min import data, load_model
 from nlsoft_min.excitation import STAGE1_SWEEP_S, STAGE2_S, STAGE3_S
-from nlsoft_min.experiments import plant_params
+from nlsoft_min.experiments import PATHS, plant_params, run_path
 from nlsoft_min.plant import DT_S
 from nlsoft_min.train import rollout_loss
+from nlsoft_min.trajectories import RAMP_S
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -70,9 +75,10 @@ def features(dataset: data.Dataset, first: int = max(COMMAND_LAGS), stop: int | 
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def fit_and_test(train, test, D: int) -> float:
-    """Test RMSE [mm] of the random-feature ridge regressor with D tanh features."""
-    (X, Y), (Xt, Yt) = train, test
+def fit(train, D: int):
+    """The random-feature ridge regressor with D tanh features fitted on ``train``
+    (X, Y); returns its prediction function x (M, features) -> y_hat (M, n) [mm]."""
+    X, Y = train
     mean, std = X.mean(axis=0), X.std(axis=0) + 1e-12
     rng = np.random.default_rng(0)
     A = rng.normal(size=(X.shape[1], D)) / np.sqrt(X.shape[1])  # (features, D)
@@ -87,8 +93,7 @@ def fit_and_test(train, test, D: int) -> float:
         P = phi(X[rows])
         G, b = G + np.dot(P.T, P), b + np.dot(P.T, Y[rows])
     W = np.linalg.solve(G + RIDGE * np.eye(len(G)), b)
-    e = np.dot(phi(Xt), W) - Yt  # (M_test, n)
-    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    return lambda x: np.dot(phi(x), W)
 
 
 def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int) -> float:
@@ -102,8 +107,26 @@ def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int) -> float:
         _, y_hat, _ = rollout_loss(model, X, Y, np.array([a]), b - a, held_sensors=False)
         e = y_hat[0] - Y[a:b]  # (b-a, n)
         errors.append(e[(k[a:b] >= first) & (k[a:b] < stop)])
-    e = np.concatenate(errors)
-    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    return rms_mm(np.concatenate(errors))
+
+
+def closed_loop(reader, model, params, seeds) -> list:
+    """``model`` tracks Table 1's paths on a twin of ``params``; per run, the RMSE [mm]
+    of the reader's and of the model's own estimate of y_{k+1}, on the same samples."""
+    first = max(int(round(RAMP_S / DT_S)), max(COMMAND_LAGS))
+    runs = []
+    for path in PATHS:
+        for seed in seeds:
+            run = run_path(model, path, seed, params)
+            t = np.arange(first, len(run["u_rad"]))  # (M,) row k: l_k, u_k -> y_{k+1}
+            x = np.concatenate([run["sensors"][t]] + [run["u_rad"][t - lag]
+                                                      for lag in COMMAND_LAGS], axis=1)
+            y = run["position_mm"][t]
+            runs.append({"path": path, "seed": seed,
+                         "reader_rmse_mm": rms_mm(reader(x) - y),
+                         "model_estimate_rmse_mm": rms_mm(run["y_hat_mm"][t] - y),
+                         "tracking_rmse_mm": rms_mm(y - run["reference_mm"][t])})
+    return runs
 
 
 def main() -> None:
@@ -115,6 +138,11 @@ def main() -> None:
     ap.add_argument("--weights", nargs="*",
                     default=[str(ROOT / "weights" / f"{m}.json") for m in ("fc", "gru", "lstm")],
                     help="models to run freely over the test repeats")
+    ap.add_argument("--closed-loop", metavar="W",
+                    help="also let W track Table 1's paths and score the largest reader on "
+                         "its runs beside W's own estimate")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
+                    help="twin seeds of the closed-loop runs")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args()
     models = {Path(w).stem: load_model(w) for w in args.weights}
@@ -126,13 +154,25 @@ def main() -> None:
         test_data = data.collect(args.test_repeats, TEST_SEED, params)
         first = STAGE3_START + max(COMMAND_LAGS)
         test = features(test_data, first, STAGE3_STOP)
-        rmse = {D: fit_and_test(train, test, D) for D in args.features}
+        readers = {D: fit(train, D) for D in args.features}
+        rmse = {D: rms_mm(reader(test[0]) - test[1]) for D, reader in readers.items()}
         free = {key: free_run_rmse(m, test_data, first, STAGE3_STOP) for key, m in models.items()}
-        rows.append({"variant": name, "plant": overrides, "test_rmse_mm": rmse,
-                     "free_run_rmse_mm": free})
+        row = {"variant": name, "plant": overrides, "test_rmse_mm": rmse,
+               "free_run_rmse_mm": free}
         print(f"{name}: test RMSE [mm] " + ", ".join(f"D = {D} {v:.3f}" for D, v in rmse.items())
               + "; free run " + ", ".join(f"{key} {v:.3f}" for key, v in free.items()),
               flush=True)
+        if args.closed_loop:
+            D = max(args.features)
+            row["closed_loop"] = {"weights": args.closed_loop, "features": D,
+                                  "runs": closed_loop(readers[D], load_model(args.closed_loop),
+                                                      params, args.seeds)}
+            for r in row["closed_loop"]["runs"]:
+                print(f"  {r['path']}, seed {r['seed']}: reader (D = {D}) "
+                      f"{r['reader_rmse_mm']:.3f}, the model's estimate "
+                      f"{r['model_estimate_rmse_mm']:.3f}, tracking {r['tracking_rmse_mm']:.3f}",
+                      flush=True)
+        rows.append(row)
     wall_s = time.perf_counter() - t0
     print(f"{wall_s:.0f} s in all")
     if args.json:
