@@ -1,7 +1,9 @@
 """How well could any regressor read the position from what the controller sees? (issue 3)
 
 Run from the repository root: ``python3 benchmarks/sensor_information.py --json OUT``
-(options: ``--train-repeats R``, ``--test-repeats R``, ``--features D ...``).
+(options: ``--train-repeats R``, ``--test-repeats R``, ``--features D ...``,
+``--weights W ...``, ``--closed-loop W``, ``--seeds S ...``; on a log of your own rig
+``--data FILE`` with ``--test-share F``, see below).
 
 Table 1's goal of 1 mm needs a running estimate closer than 1 mm (estimate_error.py).
 The controller has the sensors l_t and the commands it sent; the models also feed back
@@ -29,6 +31,11 @@ loads. With ``--closed-loop W`` the model W also tracks Table 1's paths (the
 defaults of ``nlsoft-min track``, each variant's twin), and the largest reader, fed the
 same sensors and commands, is scored on those runs beside W's own estimate, after the
 ramp and the lags: whether the information for a 1 mm estimate is there on the paths.
+
+``--data FILE`` asks the same of a log of one's own rig (a CSV or npz that
+``nlsoft-min train`` reads) instead of the twin: the last ``--test-share`` of its
+episodes (of its rows, if it is one episode) is the test part, every sample with the
+lags' history scored, and ``--weights`` (none by default) are run freely over it.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ import numpy as np
 from estimate_error import rms_mm
 
 from nlsoft_min import data, load_model
+from nlsoft_min.errors import InputError
 from nlsoft_min.excitation import STAGE1_SWEEP_S, STAGE2_S, STAGE3_S
 from nlsoft_min.experiments import PATHS, plant_params, run_path
 from nlsoft_min.plant import DT_S
@@ -96,8 +104,10 @@ def fit(train, D: int):
     return lambda x: np.dot(phi(x), W)
 
 
-def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int) -> float:
-    """RMSE [mm] of ``model`` run freely over each episode, on its samples first .. stop-1."""
+def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int | None) -> float:
+    """RMSE [mm] of ``model`` run freely over each episode, on its samples first .. stop-1
+    (to the end if stop is None)."""
+    stop = np.inf if stop is None else stop
     X, Y, t_index = data.windows(dataset, model.n_d, model.d_d)
     starts = np.array([a for a, _ in dataset.episodes()])
     k = t_index - starts[np.searchsorted(starts, t_index, side="right") - 1]  # (M,) in episode
@@ -129,6 +139,33 @@ def closed_loop(reader, model, params, seeds) -> list:
     return runs
 
 
+def split_log(dataset: data.Dataset, share: float):
+    """(train, test): the last ``share`` of the episodes, or of the rows of a log that
+    is one episode; InputError if either part holds no sample with the lags' history."""
+    episodes = dataset.episodes()
+    if len(episodes) >= 2:
+        cut = episodes[-min(len(episodes) - 1, max(1, round(share * len(episodes))))][0]
+    else:
+        cut = int(round((1.0 - share) * len(dataset)))
+    parts = [data.Dataset(dataset.t_s[a:b], dataset.u_rad[a:b], dataset.sensors[a:b],
+                          dataset.position_mm[a:b]) for a, b in ((0, cut), (cut, len(dataset)))]
+    for what, part in zip(("training", "test"), parts):
+        if not any(b - a > max(COMMAND_LAGS) + 1 for a, b in part.episodes()):
+            raise InputError(f"the {what} part holds no episode longer than "
+                             f"{max(COMMAND_LAGS) + 1} samples (the commands' lags): use a "
+                             "longer log or another --test-share")
+    return parts
+
+
+def twin_cases(args):
+    """(name, twin overrides, training set, test set, first, stop) per sensor variant."""
+    for name, overrides in VARIANTS.items():
+        params = plant_params(overrides)
+        yield (name, overrides, data.collect(args.train_repeats, TRAIN_SEED, params),
+               data.collect(args.test_repeats, TEST_SEED, params),
+               STAGE3_START + max(COMMAND_LAGS), STAGE3_STOP)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-repeats", type=int, default=40)
@@ -136,8 +173,11 @@ def main() -> None:
     ap.add_argument("--features", type=int, nargs="+", default=[0, 50, 200, 1000],
                     help="numbers D of random tanh features (0: linear regression)")
     ap.add_argument("--weights", nargs="*",
-                    default=[str(ROOT / "weights" / f"{m}.json") for m in ("fc", "gru", "lstm")],
-                    help="models to run freely over the test repeats")
+                    help="models to run freely over the test repeats (default: the shipped "
+                         "three on the twin, none with --data)")
+    ap.add_argument("--data", metavar="FILE", help="a log of your own rig instead of the twin")
+    ap.add_argument("--test-share", type=float, default=0.2,
+                    help="with --data: the share of the log that is the test part")
     ap.add_argument("--closed-loop", metavar="W",
                     help="also let W track Table 1's paths and score the largest reader on "
                          "its runs beside W's own estimate")
@@ -145,18 +185,35 @@ def main() -> None:
                     help="twin seeds of the closed-loop runs")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args()
+    try:
+        run(args)
+    except InputError as e:
+        raise SystemExit(f"sensor_information.py: {e}") from None
+
+
+def run(args) -> None:
+    """The measurement main() describes, on the twin or on ``args.data``."""
+    if args.data is not None and args.closed_loop:
+        raise InputError("--closed-loop runs on the twin: not with --data")
+    if not 0.0 < args.test_share < 1.0:
+        raise InputError(f"--test-share {args.test_share}: must lie between 0 and 1")
+    if args.weights is None:
+        args.weights = [] if args.data is not None else [
+            str(ROOT / "weights" / f"{m}.json") for m in ("fc", "gru", "lstm")]
     models = {Path(w).stem: load_model(w) for w in args.weights}
     t0 = time.perf_counter()
+    if args.data is not None:
+        train_data, test_data = split_log(data.load(args.data), args.test_share)
+        cases = [(Path(args.data).name, None, train_data, test_data, max(COMMAND_LAGS), None)]
+    else:
+        cases = twin_cases(args)
     rows = []
-    for name, overrides in VARIANTS.items():
-        params = plant_params(overrides)
-        train = features(data.collect(args.train_repeats, TRAIN_SEED, params))
-        test_data = data.collect(args.test_repeats, TEST_SEED, params)
-        first = STAGE3_START + max(COMMAND_LAGS)
-        test = features(test_data, first, STAGE3_STOP)
+    for name, overrides, train_data, test_data, first, stop in cases:
+        train = features(train_data)
+        test = features(test_data, first, stop)
         readers = {D: fit(train, D) for D in args.features}
         rmse = {D: rms_mm(reader(test[0]) - test[1]) for D, reader in readers.items()}
-        free = {key: free_run_rmse(m, test_data, first, STAGE3_STOP) for key, m in models.items()}
+        free = {key: free_run_rmse(m, test_data, first, stop) for key, m in models.items()}
         row = {"variant": name, "plant": overrides, "test_rmse_mm": rmse,
                "free_run_rmse_mm": free}
         print(f"{name}: test RMSE [mm] " + ", ".join(f"D = {D} {v:.3f}" for D, v in rmse.items())
@@ -166,7 +223,7 @@ def main() -> None:
             D = max(args.features)
             row["closed_loop"] = {"weights": args.closed_loop, "features": D,
                                   "runs": closed_loop(readers[D], load_model(args.closed_loop),
-                                                      params, args.seeds)}
+                                                      plant_params(overrides), args.seeds)}
             for r in row["closed_loop"]["runs"]:
                 print(f"  {r['path']}, seed {r['seed']}: reader (D = {D}) "
                       f"{r['reader_rmse_mm']:.3f}, the model's estimate "
@@ -176,11 +233,15 @@ def main() -> None:
     wall_s = time.perf_counter() - t0
     print(f"{wall_s:.0f} s in all")
     if args.json:
-        doc = {"command_lags": COMMAND_LAGS, "ridge": RIDGE, "train_seed": TRAIN_SEED,
-               "test_seed": TEST_SEED,
-               "test_samples_of_each_repeat": [STAGE3_START + max(COMMAND_LAGS), STAGE3_STOP],
-               "train_repeats": args.train_repeats,
-               "test_repeats": args.test_repeats, "wall_s": wall_s, "rows": rows}
+        doc = {"command_lags": COMMAND_LAGS, "ridge": RIDGE, "wall_s": wall_s, "rows": rows}
+        if args.data is not None:
+            doc.update({"data": args.data, "test_share": args.test_share})
+        else:
+            doc.update({"train_seed": TRAIN_SEED, "test_seed": TEST_SEED,
+                        "test_samples_of_each_repeat": [STAGE3_START + max(COMMAND_LAGS),
+                                                        STAGE3_STOP],
+                        "train_repeats": args.train_repeats,
+                        "test_repeats": args.test_repeats})
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
 
 
