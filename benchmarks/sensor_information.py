@@ -34,8 +34,11 @@ ramp and the lags: whether the information for a 1 mm estimate is there on the p
 
 ``--data FILE`` asks the same of a log of one's own rig (a CSV or npz that
 ``nlsoft-min train`` reads) instead of the twin: the last ``--test-share`` of its
-episodes (of its rows, if it is one episode) is the test part, every sample with the
-lags' history scored, and ``--weights`` (none by default) are run freely over it.
+episodes (of its rows, if it is one episode) is the test part, and ``--weights`` (none
+by default) are run freely over it. Every sample with the lags' history is scored, or
+those from ``--score-from-s`` to ``--score-to-s`` seconds into each episode: a log of
+the three-stage excitation repeats stages 1 and 2 in every repeat, so score stage 3
+alone (``--score-from-s 41.07 --score-to-s 59``), whose commands training has not seen.
 """
 
 from __future__ import annotations
@@ -178,6 +181,10 @@ def main() -> None:
     ap.add_argument("--data", metavar="FILE", help="a log of your own rig instead of the twin")
     ap.add_argument("--test-share", type=float, default=0.2,
                     help="with --data: the share of the log that is the test part")
+    ap.add_argument("--score-from-s", type=float, default=0.0,
+                    help="with --data: score the samples this far into each episode on [s]")
+    ap.add_argument("--score-to-s", type=float,
+                    help="with --data: and up to this far into each episode [s]")
     ap.add_argument("--closed-loop", metavar="W",
                     help="also let W track Table 1's paths and score the largest reader on "
                          "its runs beside W's own estimate")
@@ -197,6 +204,13 @@ def run(args) -> None:
         raise InputError("--closed-loop runs on the twin: not with --data")
     if not 0.0 < args.test_share < 1.0:
         raise InputError(f"--test-share {args.test_share}: must lie between 0 and 1")
+    if min(args.features) < 0:
+        raise InputError(f"--features {min(args.features)}: a number of features is 0 or more")
+    first = max(max(COMMAND_LAGS), int(round(args.score_from_s / DT_S)))
+    stop = None if args.score_to_s is None else int(round(args.score_to_s / DT_S))
+    if stop is not None and stop <= first:
+        raise InputError(f"--score-to-s {args.score_to_s}: must lie after --score-from-s and "
+                         f"the {max(COMMAND_LAGS) * DT_S:.2f} s of the commands' lags")
     if args.weights is None:
         args.weights = [] if args.data is not None else [
             str(ROOT / "weights" / f"{m}.json") for m in ("fc", "gru", "lstm")]
@@ -204,21 +218,23 @@ def run(args) -> None:
     t0 = time.perf_counter()
     if args.data is not None:
         train_data, test_data = split_log(data.load(args.data), args.test_share)
-        cases = [(Path(args.data).name, None, train_data, test_data, max(COMMAND_LAGS), None)]
+        cases = [(Path(args.data).name, None, train_data, test_data, first, stop)]
     else:
         cases = twin_cases(args)
     rows = []
     for name, overrides, train_data, test_data, first, stop in cases:
         train = features(train_data)
         test = features(test_data, first, stop)
+        if len(test[0]) == 0:
+            raise InputError(f"{name}: no test sample lies in the scored range")
         readers = {D: fit(train, D) for D in args.features}
         rmse = {D: rms_mm(reader(test[0]) - test[1]) for D, reader in readers.items()}
         free = {key: free_run_rmse(m, test_data, first, stop) for key, m in models.items()}
         row = {"variant": name, "plant": overrides, "test_rmse_mm": rmse,
                "free_run_rmse_mm": free}
         print(f"{name}: test RMSE [mm] " + ", ".join(f"D = {D} {v:.3f}" for D, v in rmse.items())
-              + "; free run " + ", ".join(f"{key} {v:.3f}" for key, v in free.items()),
-              flush=True)
+              + ("; free run " + ", ".join(f"{key} {v:.3f}" for key, v in free.items())
+                 if free else ""), flush=True)
         if args.closed_loop:
             D = max(args.features)
             row["closed_loop"] = {"weights": args.closed_loop, "features": D,
@@ -235,7 +251,8 @@ def run(args) -> None:
     if args.json:
         doc = {"command_lags": COMMAND_LAGS, "ridge": RIDGE, "wall_s": wall_s, "rows": rows}
         if args.data is not None:
-            doc.update({"data": args.data, "test_share": args.test_share})
+            doc.update({"data": args.data, "test_share": args.test_share,
+                        "scored_samples_of_each_episode": [first, stop]})
         else:
             doc.update({"train_seed": TRAIN_SEED, "test_seed": TEST_SEED,
                         "test_samples_of_each_repeat": [STAGE3_START + max(COMMAND_LAGS),
