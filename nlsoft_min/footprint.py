@@ -22,7 +22,8 @@ sensors and references; nlsoft_min.golden):
    (``instrumented``), which counts np.dot calls and their multiply-adds, elementwise
    calls (operators, comparisons, tanh, maximum, ...) and the elements they produce,
    other array calls, indexing, and the arrays and views made; from those, an estimate
-   of the heap per step on ulab firmware (``ulab_bytes``, a lower bound);
+   of the heap per step on ulab firmware (``ulab_bytes``, a lower bound), split by the
+   port's function that made the arrays (``ulab_bytes_by_function``, a median step);
 5. step time, medians: MicroPython (purenp) against CPython (the port on numpy, and
    nlsoft_min), on this host.
 
@@ -76,6 +77,8 @@ MODES = derivatives.MODES
 MARCH = "xtensawin"  # mpy-cross target: the ESP32's Xtensa LX6 (windowed ABI)
 STEPS, WARMUP, HOST_STEPS = 9, 2, 100  # defaults: measured steps, warm-up, CPython steps
 HEAP_GOAL_BYTES = 16 * 1024  # issue 4's goal for the heap allocated per control step
+TOP_FUNCTIONS = 3  # functions the summary names per model and mode
+NUMPY_DIR = str(Path(np.__file__).parent) + os.sep  # frames below it are numpy's, not the port's
 COLLECT_S = 0.02  # [s] sleep after gc.collect() so the WebAssembly build collects
 # The modules whose ``np`` ``instrumented`` replaces: nlsoft_min's run-time path, and the
 # port's modules of the same names (in ``port_main``).
@@ -196,10 +199,24 @@ def step_times_ms(ctl, job, first: int, count: int) -> list:
 
 # ------------------------------------------------------------------ 4. counting
 class Tally:
-    """Running counts (COUNT_KEYS) of the array work of an ``instrumented`` block."""
+    """Running counts (COUNT_KEYS) of the array work of an ``instrumented`` block, and
+    its ulab bytes by the function of the counted modules that made them."""
 
     def __init__(self):
         self.counts = dict.fromkeys(COUNT_KEYS, 0)
+        self.by_function = {}  # "module.function": ulab bytes
+
+    def charge(self, size: int) -> int:
+        """Book ``size`` ulab bytes to the nearest caller outside this module and numpy
+        (whose Python-level wrappers, such as ``a.max()``, reach the counting array)."""
+        frame = sys._getframe(1)
+        while frame.f_code.co_filename == __file__ or frame.f_code.co_filename.startswith(
+                NUMPY_DIR):
+            frame = frame.f_back
+        code = frame.f_code
+        name = f"{Path(code.co_filename).stem}.{getattr(code, 'co_qualname', code.co_name)}"
+        self.by_function[name] = self.by_function.get(name, 0) + size
+        return size
 
     def since(self, before: dict) -> dict:
         """The counts accrued since ``before`` (an earlier ``dict(tally.counts)``)."""
@@ -215,14 +232,14 @@ class Tally:
         if isinstance(result, np.ndarray):
             if any(isinstance(x, np.ndarray) and np.shares_memory(result, x) for x in inputs):
                 self.add(views=1, ulab_bytes=ULAB_HEADER_BYTES)
-                return ULAB_HEADER_BYTES
+                return self.charge(ULAB_HEADER_BYTES)
             item = 1 if result.dtype == np.bool_ else ULAB_FLOAT_BYTES
             size = ULAB_HEADER_BYTES + GC_BLOCK_BYTES * -(-item * result.size // GC_BLOCK_BYTES)
             self.add(new_arrays=1, ulab_bytes=size)
-            return size
+            return self.charge(size)
         if isinstance(result, (float, np.floating)):
             self.add(scalars=1, ulab_bytes=BOXED_FLOAT_BYTES)
-            return BOXED_FLOAT_BYTES
+            return self.charge(BOXED_FLOAT_BYTES)
         return 0
 
 
@@ -289,7 +306,7 @@ class _CountingArray(np.ndarray):
         region = plain[_plain(key)]
         self.tally.add(index_calls=1, index_elements=_size(region))
         if isinstance(region, np.ndarray):  # a[slice] = value: ulab writes through a view
-            self.tally.add(views=1, ulab_bytes=ULAB_HEADER_BYTES)
+            self.tally.add(views=1, ulab_bytes=self.tally.charge(ULAB_HEADER_BYTES))
         plain[_plain(key)] = _plain(value)
 
     def _method(self, name, *args):
@@ -373,17 +390,28 @@ def median_counts(tally, step, first: int, count: int) -> dict:
     return {key: statistics.median_low([s[key] for s in per_step]) for key in COUNT_KEYS}
 
 
-def count_steps(modules, controller_module, model_module, job) -> dict:
-    """Median per COUNT_KEYS over the job's measured steps, after its warm-up."""
+def count_steps(modules, controller_module, model_module, job):
+    """Median per COUNT_KEYS over the job's measured steps, after its warm-up; and the
+    ulab bytes by function ("module.function", largest first) of the first measured
+    step whose ulab bytes are that median, so they add up to it."""
     with instrumented(modules) as tally:
         ctl = make_controller(controller_module, model_module, job)
+        by_step = []  # per measured step: {function: ulab bytes}
 
         def step(k):
+            before = dict(tally.by_function)
             ctl.step(job["sensors"][k], job["windows"][k])
+            by_step.append({name: total - before.get(name, 0)
+                            for name, total in tally.by_function.items()
+                            if total != before.get(name, 0)})
 
         for k in range(job["warmup"]):
             step(k)
-        return median_counts(tally, step, job["warmup"], job["steps"])
+        del by_step[:]
+        counts = median_counts(tally, step, job["warmup"], job["steps"])
+        median = next(spent for spent in by_step
+                      if sum(spent.values()) == counts["ulab_bytes"])
+        return counts, dict(sorted(median.items(), key=lambda item: (-item[1], item[0])))
 
 
 def port_main() -> None:
@@ -401,9 +429,10 @@ def port_main() -> None:
     for key, job in jobs.items():
         ctl = make_controller(mods["controller"], mods["model"], job)
         times = step_times_ms(ctl, job, 0, job["warmup"] + job["host_steps"])
+        counts, by_function = count_steps(tuple(mods.values()), mods["controller"],
+                                          mods["model"], job)
         results[key] = {"step_ms": statistics.median(times[job["warmup"]:]),
-                        "counts": count_steps(tuple(mods.values()), mods["controller"],
-                                              mods["model"], job)}
+                        "counts": counts, "ulab_bytes_by_function": by_function}
     json.dump({"backend": NAME, "numpy": np.__version__, "results": results}, sys.stdout)
 
 
@@ -576,6 +605,7 @@ def measure(steps=STEPS, warmup=WARMUP, host_steps=HOST_STEPS, jobs=1, log=None)
             "cpython_port_numpy_step_ms": port["results"][key]["step_ms"],
             "cpython_nlsoft_min_step_ms": result["cpython_nlsoft_min_step_ms"],
             "ulab_heap_per_step_estimate_bytes": counts["ulab_bytes"],
+            "ulab_bytes_by_function": port["results"][key]["ulab_bytes_by_function"],
             "counts": {k: v for k, v in counts.items() if k != "ulab_bytes"},
         }
     first = next(iter(vm.values()))
@@ -594,6 +624,9 @@ def measure(steps=STEPS, warmup=WARMUP, host_steps=HOST_STEPS, jobs=1, log=None)
         "ulab_estimate": {"formula": ULAB_FORMULA, "header_bytes": ULAB_HEADER_BYTES,
                           "gc_block_bytes": GC_BLOCK_BYTES, "float_bytes": ULAB_FLOAT_BYTES,
                           "boxed_float_bytes": BOXED_FLOAT_BYTES,
+                          "by_function": "ulab_bytes_by_function: the estimate's bytes by "
+                                         "the port's function that made them, in a measured "
+                                         "step whose estimate is the median",
                           "kind": "estimate, lower bound: arrays, views and floats read out "
                                   "only; no tuples, lists, slices, bound methods or floats "
                                   "from Python arithmetic"},
@@ -644,6 +677,12 @@ def table(doc) -> str:
                 f"{r['cpython_nlsoft_min_step_ms']:7.2f}{c['dot_calls']:6d}{c['dot_macs']:8d}"
                 f"{c['other_calls']:7d}{c['elementwise_calls']:7d}"
                 f"{c['elementwise_elements']:9d}")
+    lines.append(f"where the ulab estimate goes (a median step), the {TOP_FUNCTIONS} largest:")
+    for name, modes in doc["models"].items():
+        for mode, r in modes.items():
+            top = list(r["ulab_bytes_by_function"].items())[:TOP_FUNCTIONS]
+            lines.append(f"  {name:6}{mode:16}" + ", ".join(f"{f} {b / 1024:.1f} kB"
+                                                            for f, b in top))
     lines.append("port, host: CPython, the port on numpy and nlsoft_min; MP ctl: the live "
                  "heap of the controller after the steps. Not measured: " + "; ".join(
                      doc["not_measured"]))

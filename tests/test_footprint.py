@@ -11,6 +11,7 @@ import io
 import json
 import math
 import shutil
+import sys
 import types
 from pathlib import Path
 
@@ -104,8 +105,28 @@ def test_counting_rules_on_small_arrays():
     blocks = sum(math.ceil(4 * size / 16) for size in data.values())
     assert k["ulab_bytes"] == 48 * (4 + 2) + 16 * blocks + 16
     assert k["ulab_dot_bytes"] == 48 + 16 * math.ceil(4 * 8 / 16)  # c, (4, 2), counted at float32
+    assert tally.by_function == {"test_footprint.test_counting_rules_on_small_arrays":
+                                 k["ulab_bytes"]}  # every byte, views written through too
     assert d.shape == (4, 2) and s == 0.0 and isinstance(c, np.ndarray)
     assert module.np is np  # restored
+
+
+def test_ulab_bytes_are_booked_to_the_function_that_made_them():
+    module = types.SimpleNamespace(np=np)
+
+    def make(size):
+        return module.np.zeros(size)
+
+    def where(code):  # "module.function", as footprint names it
+        return f"test_footprint.{getattr(code, 'co_qualname', code.co_name)}"
+
+    here = sys._getframe().f_code
+    with footprint.instrumented([module]) as tally:
+        make(4)  # 16 data bytes: one 16-byte block
+        make(8)  # two blocks
+        module.np.ones(3)  # 12 bytes: one block, made here
+    assert tally.by_function == {where(make.__code__): 2 * 48 + 16 * 3, where(here): 48 + 16}
+    assert sum(tally.by_function.values()) == tally.counts["ulab_bytes"]
 
 
 def test_weights_are_four_bytes_per_parameter_and_fit_flash():
@@ -124,9 +145,12 @@ def test_report_has_every_model_and_mode_with_numbers(report):
         assert set(doc["models"][name]) == set(MODES)
         for mode, r in doc["models"][name].items():
             for key, value in r.items():
-                if key != "counts":
+                if key not in ("counts", "ulab_bytes_by_function"):
                     assert value > 0 and math.isfinite(value), (name, mode, key, value)
             assert all(v > 0 for v in r["counts"].values()), (name, mode, r["counts"])
+            by_function = r["ulab_bytes_by_function"]  # a median step's estimate, split up
+            assert min(by_function.values()) > 0, (name, mode, by_function)
+            assert sum(by_function.values()) == r["ulab_heap_per_step_estimate_bytes"]
             assert f"{name:6}{mode:16}" in printed
     assert doc["command"] == "nlsoft-min footprint " + " ".join(REPORT_ARGS)
     assert "ESP32" in doc["not_measured"][0] and "ulab" in doc["not_measured"][1]
@@ -166,10 +190,12 @@ def test_port_counts_equal_nlsoft_min_counts(report):
         episode = golden.read(golden.GOLDEN_DIR / f"{name}_{mode}.json")
         job = footprint.episode_job(episode, s["warmup_steps"] + s["steps"], s["warmup_steps"],
                                     s["steps"])
-        host = footprint.count_steps(footprint.HOST_MODULES, controller, model, job)
+        host, host_by_function = footprint.count_steps(footprint.HOST_MODULES, controller,
+                                                       model, job)
         port = doc["models"][name][mode]
         assert host["ulab_bytes"] == port["ulab_heap_per_step_estimate_bytes"]
         assert {k: v for k, v in host.items() if k != "ulab_bytes"} == port["counts"]
+        assert host_by_function == port["ulab_bytes_by_function"]  # same functions, bytes
 
 
 @ONE_AT_A_TIME  # the report's run: one interpreter per core, once
