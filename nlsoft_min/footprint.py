@@ -207,14 +207,19 @@ class Tally:
         self.by_function = {}  # "module.function": ulab bytes
 
     def charge(self, size: int) -> int:
-        """Book ``size`` ulab bytes to the nearest caller outside this module and numpy
-        (whose Python-level wrappers, such as ``a.max()``, reach the counting array)."""
+        """Book ``size`` ulab bytes to the nearest calling function outside this module
+        and numpy (whose Python-level wrappers, such as ``a.max()``, reach the counting
+        array), comprehensions and lambdas counted in the function around them (Python
+        3.12 inlines list comprehensions, so the names do not depend on the version)."""
         frame = sys._getframe(1)
-        while frame.f_code.co_filename == __file__ or frame.f_code.co_filename.startswith(
-                NUMPY_DIR):
+        while frame.f_back is not None and _not_a_caller(frame.f_code):
             frame = frame.f_back
         code = frame.f_code
-        name = f"{Path(code.co_filename).stem}.{getattr(code, 'co_qualname', code.co_name)}"
+        qualname = getattr(code, "co_qualname", None)
+        if qualname is None:  # Python < 3.11: the class from the method's self
+            owner = frame.f_locals.get("self")
+            qualname = code.co_name if owner is None else f"{type(owner).__name__}.{code.co_name}"
+        name = f"{Path(code.co_filename).stem}.{qualname}"
         self.by_function[name] = self.by_function.get(name, 0) + size
         return size
 
@@ -241,6 +246,13 @@ class Tally:
             self.add(scalars=1, ulab_bytes=BOXED_FLOAT_BYTES)
             return self.charge(BOXED_FLOAT_BYTES)
         return 0
+
+
+def _not_a_caller(code) -> bool:
+    """True for frames ``Tally.charge`` looks past: this module's, numpy's, and
+    comprehensions and lambdas (but not a module's top level)."""
+    return (code.co_filename == __file__ or code.co_filename.startswith(NUMPY_DIR)
+            or (code.co_name.startswith("<") and code.co_name != "<module>"))
 
 
 def _plain(value):

@@ -125,7 +125,10 @@ def test_ulab_bytes_are_booked_to_the_function_that_made_them():
         make(4)  # 16 data bytes: one 16-byte block
         make(8)  # two blocks
         module.np.ones(3)  # 12 bytes: one block, made here
-    assert tally.by_function == {where(make.__code__): 2 * 48 + 16 * 3, where(here): 48 + 16}
+        module.np.ones(2).max()  # one block and a float, made here (max runs in numpy's code)
+        [module.np.ones(1) for _ in range(2)]  # two arrays of one block, made here
+    assert tally.by_function == {where(make.__code__): 2 * 48 + 16 * 3,
+                                 where(here): 4 * (48 + 16) + 16}
     assert sum(tally.by_function.values()) == tally.counts["ulab_bytes"]
 
 
