@@ -11,14 +11,20 @@ from nlsoft.backend import FLOAT, np
 ACTIVATIONS = ("relu", "tanh", "sigmoid", "linear")
 
 
-def _sigmoid(a):
+def _sigmoid(a, overwrite=False):
     """Logistic function 1 / (1 + exp(-a)), computed as 0.5 + 0.5 tanh(a / 2).
 
     The identity is exact; this form never overflows (exp(-a) would for
     a < -709 in float64, a < -88 in float32) and needs only ``tanh``, which ulab
-    has. Its absolute error is about one machine epsilon.
+    has. Its absolute error is about one machine epsilon. With ``overwrite`` a is
+    halved in place, one array fewer, for an a the caller no longer needs (the
+    recurrent cells' gate sums); the result is the same to the bit.
     """
-    y = np.tanh(0.5 * a)
+    if overwrite:
+        a *= 0.5
+        y = np.tanh(a)
+    else:
+        y = np.tanh(0.5 * a)
     y *= 0.5  # in place, as the layers below: no temporary array per operation
     y += 0.5
     return y
@@ -174,12 +180,13 @@ class GRU:
             gh += p["bias_hh"]
         gi = np.dot(x, p["weight_ih"].T)  # (B, 3H)   W_i* x, then b_i* in place
         gi += p["bias_ih"]
-        r = _sigmoid(gi[:, :H] + gh[:, :H])  # (B, H)   (G1)
-        z = _sigmoid(gi[:, H : 2 * H] + gh[:, H : 2 * H])  # (B, H)   (G2)
+        r = _sigmoid(gi[:, :H] + gh[:, :H], True)  # (B, H)   (G1)
+        z = _sigmoid(gi[:, H : 2 * H] + gh[:, H : 2 * H], True)  # (B, H)   (G2)
         hn = gh[:, 2 * H :]  # (B, H)   W_hn h + b_hn
         n = np.tanh(gi[:, 2 * H :] + r * hn)  # (B, H)   (G3)
         h_new = (1.0 - z) * n  # (B, H)   (G4)
-        h_new += z * h
+        if state is not None:  # from rest h = 0, and z * h would add zeros
+            h_new += z * h
         return h_new, h_new, (x, h, r, z, n, hn)
 
     def backward(self, dy, dstate, cache, need_grads=True):
@@ -278,10 +285,10 @@ class LSTM:
             h = np.array(state[0], dtype=self.dtype)  # (B, H)
             c = np.array(state[1], dtype=self.dtype)  # (B, H)
             a += np.dot(h, p["weight_hh"].T) + p["bias_hh"]  # (B, 4H)
-        i = _sigmoid(a[:, :H])  # (B, H)   (L1)
-        f = _sigmoid(a[:, H : 2 * H])  # (B, H)   (L2)
+        i = _sigmoid(a[:, :H], True)  # (B, H)   (L1); a's slices are spent
+        f = _sigmoid(a[:, H : 2 * H], True)  # (B, H)   (L2)
         g = np.tanh(a[:, 2 * H : 3 * H])  # (B, H)   (L3)
-        o = _sigmoid(a[:, 3 * H :])  # (B, H)   (L4)
+        o = _sigmoid(a[:, 3 * H :], True)  # (B, H)   (L4)
         c_new = f * c  # (B, H)   (L5)
         c_new += i * g
         tc = np.tanh(c_new)  # (B, H)   tanh(c') in (L6)
