@@ -217,8 +217,11 @@ class GRU:
         r = _sigmoid(gi[:, :H] + gh[:, :H], True)  # (B, H)   (G1)
         z = _sigmoid(gi[:, H : 2 * H] + gh[:, H : 2 * H], True)  # (B, H)   (G2)
         hn = gh[:, 2 * H :]  # (B, H)   W_hn h + b_hn
-        n = np.tanh(gi[:, 2 * H :] + r * hn)  # (B, H)   (G3)
-        h_new = (1.0 - z) * n  # (B, H)   (G4)
+        a_n = r * hn  # (B, H)   (G3): r * (W_hn h + b_hn), then W_in x + b_in in place
+        a_n += gi[:, 2 * H :]
+        n = np.tanh(a_n)  # (B, H)   (G3)
+        h_new = 1.0 - z  # (B, H)   (G4), then times n in place
+        h_new *= n
         if state is not None:  # from rest h = 0, and z * h would add zeros
             h_new += z * h
         return h_new, h_new, (x, h, r, z, n, hn)
