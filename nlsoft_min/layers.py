@@ -331,8 +331,11 @@ class LSTM:
         f = _sigmoid(a[:, H : 2 * H], True)  # (B, H)   (L2)
         g = np.tanh(a[:, 2 * H : 3 * H])  # (B, H)   (L3)
         o = _sigmoid(a[:, 3 * H :], True)  # (B, H)   (L4)
-        c_new = f * c  # (B, H)   (L5)
-        c_new += i * g
+        if state is None:  # from rest c = 0, and f * c would add zeros
+            c_new = i * g  # (B, H)   (L5)
+        else:
+            c_new = f * c  # (B, H)   (L5)
+            c_new += i * g
         tc = np.tanh(c_new)  # (B, H)   tanh(c') in (L6)
         h_new = o * tc  # (B, H)   (L6)
         return h_new, (h_new, c_new), (x, h, c, i, f, g, o, tc)
