@@ -35,11 +35,10 @@ from scaling import wide_model
 from nlsoft_min import data, load_model
 from nlsoft_min.cli import SHIPPED_DATA, SHIPPED_SEEDS
 from nlsoft_min.controller import ControllerConfig
-from nlsoft_min.experiments import plant_params
+from nlsoft_min.experiments import PATHS, plant_params
 from nlsoft_min.train import TrainConfig, fit
 
 ROOT = Path(__file__).resolve().parent.parent
-PATHS = ("eight", "pringle", "line")
 
 
 def main() -> None:

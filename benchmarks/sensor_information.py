@@ -25,7 +25,7 @@ white noise, neither. Reported: the RMSE of the Euclidean error on those test sa
 [mm], per variant and D. It is not a bound (a better regressor could do better); it is
 scored open loop, on the excitation, not on Table 1's paths in closed loop. Beside it,
 the shipped models (``--weights``) run freely over each test repeat as the controller's
-estimator does (train.free_run_l2: alpha from their own predictions, sensors read
+estimator does (train.free_run: alpha from their own predictions, sensors read
 afresh), scored on the same samples; they were trained on the default sensors, with
 loads. With ``--closed-loop W`` the model W also tracks Table 1's paths (the
 defaults of ``nlsoft-min track``, each variant's twin), and the largest reader, fed the
@@ -56,7 +56,7 @@ from nlsoft_min.errors import InputError
 from nlsoft_min.excitation import STAGE1_SWEEP_S, STAGE2_S, STAGE3_S
 from nlsoft_min.experiments import PATHS, plant_params, run_path
 from nlsoft_min.plant import DT_S
-from nlsoft_min.train import rollout_loss
+from nlsoft_min.train import free_run
 from nlsoft_min.trajectories import RAMP_S
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -66,6 +66,7 @@ RIDGE = 1e-2  # ridge weight on the standardised features
 TRAIN_SEED, TEST_SEED = 11, 12  # the collect() seeds, neither is a shipped data set's
 STAGE3_START = int(round((2 * STAGE1_SWEEP_S + STAGE2_S) / DT_S))  # sample in a repeat
 STAGE3_STOP = STAGE3_START + int(round(STAGE3_S / DT_S))
+SCORED = (STAGE3_START + max(COMMAND_LAGS), STAGE3_STOP)  # samples of a test repeat scored
 VARIANTS = {  # twin parameters (plant_params overrides) of both data sets
     "default sensors": [],
     "no drift": ["sensor_drift=0"],
@@ -74,14 +75,18 @@ VARIANTS = {  # twin parameters (plant_params overrides) of both data sets
 }
 
 
+def reader_inputs(sensors, u_rad, t):
+    """x_t (M, w + m len(COMMAND_LAGS)) of the rows t (M,): l_t and the lagged commands."""
+    return np.concatenate([sensors[t]] + [u_rad[t - lag] for lag in COMMAND_LAGS], axis=1)
+
+
 def features(dataset: data.Dataset, first: int = max(COMMAND_LAGS), stop: int | None = None):
     """(x_t, y_{t+1}) of the samples t = first .. stop-1 of each episode (all of them
     with COMMAND_LAGS of history and a next sample by default)."""
     xs, ys = [], []
     for a, b in dataset.episodes():
         t = np.arange(a + first, min(b - 1, b if stop is None else a + stop))  # (M,)
-        lagged = [dataset.u_rad[t - lag] for lag in COMMAND_LAGS]  # each (M, m)
-        xs.append(np.concatenate([dataset.sensors[t]] + lagged, axis=1))
+        xs.append(reader_inputs(dataset.sensors, dataset.u_rad, t))
         ys.append(dataset.position_mm[t + 1])
     return np.concatenate(xs), np.concatenate(ys)
 
@@ -114,13 +119,8 @@ def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int | None) ->
     X, Y, t_index = data.windows(dataset, model.n_d, model.d_d)
     starts = np.array([a for a, _ in dataset.episodes()])
     k = t_index - starts[np.searchsorted(starts, t_index, side="right") - 1]  # (M,) in episode
-    edges = np.concatenate([[0], np.nonzero(np.diff(t_index) != 1)[0] + 1, [len(t_index)]])
-    errors = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        _, y_hat, _ = rollout_loss(model, X, Y, np.array([a]), b - a, held_sensors=False)
-        e = y_hat[0] - Y[a:b]  # (b-a, n)
-        errors.append(e[(k[a:b] >= first) & (k[a:b] < stop)])
-    return rms_mm(np.concatenate(errors))
+    e = free_run(model, X, Y, t_index) - Y  # (M, n)
+    return rms_mm(e[(k >= first) & (k < stop)])
 
 
 def closed_loop(reader, model, params, seeds) -> list:
@@ -132,11 +132,10 @@ def closed_loop(reader, model, params, seeds) -> list:
         for seed in seeds:
             run = run_path(model, path, seed, params)
             t = np.arange(first, len(run["u_rad"]))  # (M,) row k: l_k, u_k -> y_{k+1}
-            x = np.concatenate([run["sensors"][t]] + [run["u_rad"][t - lag]
-                                                      for lag in COMMAND_LAGS], axis=1)
             y = run["position_mm"][t]
             runs.append({"path": path, "seed": seed,
-                         "reader_rmse_mm": rms_mm(reader(x) - y),
+                         "reader_rmse_mm": rms_mm(reader(reader_inputs(run["sensors"],
+                                                                       run["u_rad"], t)) - y),
                          "model_estimate_rmse_mm": rms_mm(run["y_hat_mm"][t] - y),
                          "tracking_rmse_mm": rms_mm(y - run["reference_mm"][t])})
     return runs
@@ -165,8 +164,7 @@ def twin_cases(args):
     for name, overrides in VARIANTS.items():
         params = plant_params(overrides)
         yield (name, overrides, data.collect(args.train_repeats, TRAIN_SEED, params),
-               data.collect(args.test_repeats, TEST_SEED, params),
-               STAGE3_START + max(COMMAND_LAGS), STAGE3_STOP)
+               data.collect(args.test_repeats, TEST_SEED, params), *SCORED)
 
 
 def main() -> None:
@@ -255,8 +253,7 @@ def run(args) -> None:
                         "scored_samples_of_each_episode": [first, stop]})
         else:
             doc.update({"train_seed": TRAIN_SEED, "test_seed": TEST_SEED,
-                        "test_samples_of_each_repeat": [STAGE3_START + max(COMMAND_LAGS),
-                                                        STAGE3_STOP],
+                        "test_samples_of_each_repeat": list(SCORED),
                         "train_repeats": args.train_repeats,
                         "test_repeats": args.test_repeats})
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")

@@ -272,19 +272,23 @@ def evaluate_windows(model, X, Y, t_index, horizon=EVAL_HORIZON):
     return out
 
 
-def free_run_l2(model, X, Y, t_index) -> float:
-    """L2 [mm] of h run freely over each whole episode, as the controller's estimator runs.
+def free_run(model, X, Y, t_index) -> np.ndarray:
+    """y_hat (M, n) [mm] of h run freely over each whole episode of the windows, as the
+    controller's estimator runs.
 
     alpha starts from the measured positions at the episode's first window and is then
     fed the model's own predictions only; the sensors are read afresh every step. No
     motion capture after the start: this is how well the model knows where it is.
     """
     edges = np.concatenate([[0], np.nonzero(np.diff(t_index) != 1)[0] + 1, [len(t_index)]])
-    errors = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        _, y_hat, _ = rollout_loss(model, X, Y, np.array([a]), b - a, held_sensors=False)
-        errors.append(np.sqrt(np.sum((y_hat[0] - Y[a:b]) ** 2, axis=1)))
-    return float(np.mean(np.concatenate(errors)))
+    return np.concatenate([rollout_loss(model, X, Y, np.array([a]), b - a,
+                                        held_sensors=False)[1][0]
+                           for a, b in zip(edges[:-1], edges[1:])])
+
+
+def free_run_l2(model, X, Y, t_index) -> float:
+    """L2 [mm] of ``free_run``: how well the model knows where it is."""
+    return l2(free_run(model, X, Y, t_index), Y)
 
 
 def l2(y_hat, y) -> float:
