@@ -2,8 +2,9 @@
 
 Run from the repository root: ``python3 benchmarks/sensor_information.py --json OUT``
 (options: ``--train-repeats R``, ``--test-repeats R``, ``--features D ...``,
-``--weights W ...``, ``--closed-loop W``, ``--seeds S ...``; on a log of your own rig
-``--data FILE`` with ``--test-share F``, see below).
+``--sensor-lags L ...``, ``--variants NAME ...``, ``--weights W ...``, ``--closed-loop W``,
+``--seeds S ...``; on a log of your own rig ``--data FILE`` with ``--test-share F``, see
+below).
 
 Table 1's goal of 1 mm needs a running estimate closer than 1 mm (estimate_error.py).
 The controller has the sensors l_t and the commands it sent; the models also feed back
@@ -11,7 +12,8 @@ their own past predictions, which carry nothing the first two did not. This scri
 fits a regressor far larger than the paper's networks to exactly that information and
 asks how close it gets to y_{t+1} on plants it has not seen:
 
-    features x_t = [l_t, u_t, u_{t-1}, u_{t-2}, u_{t-4}, ..., u_{t-128}]   (COMMAND_LAGS)
+    features x_t = [l_{t-L} for L in --sensor-lags (SENSOR_LAGS: l_t alone),
+                    u_t, u_{t-1}, u_{t-2}, u_{t-4}, ..., u_{t-128}]   (COMMAND_LAGS)
     y_hat_{t+1} = W [tanh(A z_t + c), z_t, 1],   z_t = x_t standardised
 
 with A (D, features) and c drawn once (seed 0; random features) and W by ridge
@@ -21,16 +23,21 @@ the excitation, but stages 1 and 2 are the same in every repeat (excitation.py),
 only stage 3 is scored, from COMMAND_LAGS[-1] samples after its start (the whole
 command history then unseen in training) to its end, before the return ramp. No loads.
 Each twin variant changes the sensors of both data sets: the defaults, no drift, no
-white noise, neither. Reported: the RMSE of the Euclidean error on those test samples
-[mm], per variant and D. It is not a bound (a better regressor could do better); it is
-scored open loop, on the excitation, not on Table 1's paths in closed loop. Beside it,
-the shipped models (``--weights``) run freely over each test repeat as the controller's
-estimator does (train.free_run: alpha from their own predictions, sensors read
-afresh), scored on the same samples; they were trained on the default sensors, with
-loads. With ``--closed-loop W`` the model W also tracks Table 1's paths (the
-defaults of ``nlsoft-min track``, each variant's twin), and the largest reader, fed the
-same sensors and commands, is scored on those runs beside W's own estimate, after the
-ramp and the lags: whether the information for a 1 mm estimate is there on the paths.
+white noise, neither (``--variants`` runs the named ones alone). Reported: the RMSE of
+the Euclidean error on those test samples [mm], per variant and D. It is not a bound (a
+better regressor could do better); it is scored open loop, on the excitation, not on
+Table 1's paths in closed loop. Beside it, the shipped models (``--weights``) run
+freely over each test repeat as the controller's estimator does (train.free_run: alpha
+from their own predictions, sensors read afresh), scored on the same samples; they were
+trained on the default sensors, with loads. With ``--closed-loop W`` the model W also
+tracks Table 1's paths (the defaults of ``nlsoft-min track``, each variant's twin), and
+the largest reader, fed the same sensors and commands, is scored on those runs beside
+W's own estimate, after the ramp and the lags: whether the information for a 1 mm
+estimate is there on the paths.
+
+``--sensor-lags L ...`` gives the reader the sensors of past samples too, l_{t-L} for
+each L (0 to max(COMMAND_LAGS), so that the scored samples keep their history): whether
+the sensors' history, averaging their white noise, would let it read the tip better.
 
 ``--data FILE`` asks the same of a log of one's own rig (a CSV or npz that
 ``nlsoft-min train`` reads) instead of the twin: the last ``--test-share`` of its
@@ -62,6 +69,7 @@ from nlsoft_min.trajectories import RAMP_S
 ROOT = Path(__file__).resolve().parent.parent
 
 COMMAND_LAGS = (0, 1, 2, 4, 8, 16, 32, 64, 128)  # samples back; 128 = 1.07 s at 120 Hz
+SENSOR_LAGS = (0,)  # samples back of the sensors fed to the reader (--sensor-lags)
 RIDGE = 1e-2  # ridge weight on the standardised features
 TRAIN_SEED, TEST_SEED = 11, 12  # the collect() seeds, neither is a shipped data set's
 STAGE3_START = int(round((2 * STAGE1_SWEEP_S + STAGE2_S) / DT_S))  # sample in a repeat
@@ -75,18 +83,21 @@ VARIANTS = {  # twin parameters (plant_params overrides) of both data sets
 }
 
 
-def reader_inputs(sensors, u_rad, t):
-    """x_t (M, w + m len(COMMAND_LAGS)) of the rows t (M,): l_t and the lagged commands."""
-    return np.concatenate([sensors[t]] + [u_rad[t - lag] for lag in COMMAND_LAGS], axis=1)
+def reader_inputs(sensors, u_rad, t, sensor_lags=SENSOR_LAGS):
+    """x_t (M, w len(sensor_lags) + m len(COMMAND_LAGS)) of the rows t (M,): the lagged
+    sensors (l_t alone by default) and the lagged commands."""
+    return np.concatenate([sensors[t - lag] for lag in sensor_lags]
+                          + [u_rad[t - lag] for lag in COMMAND_LAGS], axis=1)
 
 
-def features(dataset: data.Dataset, first: int = max(COMMAND_LAGS), stop: int | None = None):
+def features(dataset: data.Dataset, first: int = max(COMMAND_LAGS), stop: int | None = None,
+             sensor_lags=SENSOR_LAGS):
     """(x_t, y_{t+1}) of the samples t = first .. stop-1 of each episode (all of them
     with COMMAND_LAGS of history and a next sample by default)."""
     xs, ys = [], []
     for a, b in dataset.episodes():
         t = np.arange(a + first, min(b - 1, b if stop is None else a + stop))  # (M,)
-        xs.append(reader_inputs(dataset.sensors, dataset.u_rad, t))
+        xs.append(reader_inputs(dataset.sensors, dataset.u_rad, t, sensor_lags))
         ys.append(dataset.position_mm[t + 1])
     return np.concatenate(xs), np.concatenate(ys)
 
@@ -123,9 +134,10 @@ def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int | None) ->
     return rms_mm(e[(k >= first) & (k < stop)])
 
 
-def closed_loop(reader, model, params, seeds) -> list:
+def closed_loop(reader, model, params, seeds, sensor_lags=SENSOR_LAGS) -> list:
     """``model`` tracks Table 1's paths on a twin of ``params``; per run, the RMSE [mm]
-    of the reader's and of the model's own estimate of y_{k+1}, on the same samples."""
+    of the reader's (fed the sensors of ``sensor_lags``) and of the model's own estimate
+    of y_{k+1}, on the same samples."""
     first = max(int(round(RAMP_S / DT_S)), max(COMMAND_LAGS))
     runs = []
     for path in PATHS:
@@ -134,8 +146,8 @@ def closed_loop(reader, model, params, seeds) -> list:
             t = np.arange(first, len(run["u_rad"]))  # (M,) row k: l_k, u_k -> y_{k+1}
             y = run["position_mm"][t]
             runs.append({"path": path, "seed": seed,
-                         "reader_rmse_mm": rms_mm(reader(reader_inputs(run["sensors"],
-                                                                       run["u_rad"], t)) - y),
+                         "reader_rmse_mm": rms_mm(reader(reader_inputs(
+                             run["sensors"], run["u_rad"], t, sensor_lags)) - y),
                          "model_estimate_rmse_mm": rms_mm(run["y_hat_mm"][t] - y),
                          "tracking_rmse_mm": rms_mm(y - run["reference_mm"][t])})
     return runs
@@ -160,8 +172,10 @@ def split_log(dataset: data.Dataset, share: float):
 
 
 def twin_cases(args):
-    """(name, twin overrides, training set, test set, first, stop) per sensor variant."""
-    for name, overrides in VARIANTS.items():
+    """(name, twin overrides, training set, test set, first, stop) per sensor variant
+    (those of ``args.variants``, all by default)."""
+    for name in VARIANTS if args.variants is None else args.variants:
+        overrides = VARIANTS[name]
         params = plant_params(overrides)
         yield (name, overrides, data.collect(args.train_repeats, TRAIN_SEED, params),
                data.collect(args.test_repeats, TEST_SEED, params), *SCORED)
@@ -173,6 +187,13 @@ def main() -> None:
     ap.add_argument("--test-repeats", type=int, default=8)
     ap.add_argument("--features", type=int, nargs="+", default=[0, 50, 200, 1000],
                     help="numbers D of random tanh features (0: linear regression)")
+    ap.add_argument("--sensor-lags", type=int, nargs="+", default=list(SENSOR_LAGS),
+                    metavar="L",
+                    help="feed the reader the sensors l_{t-L} of each of these lags "
+                         f"(samples, 0 to {max(COMMAND_LAGS)}; default: l_t alone)")
+    ap.add_argument("--variants", nargs="+", metavar="NAME",
+                    help="the twin's sensor variants to run (default: all, "
+                         + ", ".join(f"'{v}'" for v in VARIANTS) + ")")
     ap.add_argument("--weights", nargs="*",
                     help="models to run freely over the test repeats (default: the shipped "
                          "three on the twin, none with --data)")
@@ -204,6 +225,20 @@ def run(args) -> None:
         raise InputError(f"--test-share {args.test_share}: must lie between 0 and 1")
     if min(args.features) < 0:
         raise InputError(f"--features {min(args.features)}: a number of features is 0 or more")
+    bad = [lag for lag in args.sensor_lags if not 0 <= lag <= max(COMMAND_LAGS)]
+    if bad:
+        raise InputError(f"--sensor-lags {bad[0]}: a sensor lag lies between 0 and "
+                         f"{max(COMMAND_LAGS)} samples (the commands' longest lag)")
+    if len(set(args.sensor_lags)) < len(args.sensor_lags):
+        raise InputError(f"--sensor-lags {' '.join(map(str, args.sensor_lags))}: "
+                         "name each lag once")
+    if args.variants is not None:
+        if args.data is not None:
+            raise InputError("--variants chooses the twin's sensors: not with --data")
+        unknown = [v for v in args.variants if v not in VARIANTS]
+        if unknown:
+            raise InputError(f"--variants {unknown[0]!r}: no such variant (choose from "
+                             + ", ".join(repr(v) for v in VARIANTS) + ")")
     first = max(max(COMMAND_LAGS), int(round(args.score_from_s / DT_S)))
     stop = None if args.score_to_s is None else int(round(args.score_to_s / DT_S))
     if stop is not None and stop <= first:
@@ -221,8 +256,8 @@ def run(args) -> None:
         cases = twin_cases(args)
     rows = []
     for name, overrides, train_data, test_data, first, stop in cases:
-        train = features(train_data)
-        test = features(test_data, first, stop)
+        train = features(train_data, sensor_lags=args.sensor_lags)
+        test = features(test_data, first, stop, args.sensor_lags)
         if len(test[0]) == 0:
             raise InputError(f"{name}: no test sample lies in the scored range")
         readers = {D: fit(train, D) for D in args.features}
@@ -237,7 +272,8 @@ def run(args) -> None:
             D = max(args.features)
             row["closed_loop"] = {"weights": args.closed_loop, "features": D,
                                   "runs": closed_loop(readers[D], load_model(args.closed_loop),
-                                                      plant_params(overrides), args.seeds)}
+                                                      plant_params(overrides), args.seeds,
+                                                      args.sensor_lags)}
             for r in row["closed_loop"]["runs"]:
                 print(f"  {r['path']}, seed {r['seed']}: reader (D = {D}) "
                       f"{r['reader_rmse_mm']:.3f}, the model's estimate "
@@ -247,7 +283,8 @@ def run(args) -> None:
     wall_s = time.perf_counter() - t0
     print(f"{wall_s:.0f} s in all")
     if args.json:
-        doc = {"command_lags": COMMAND_LAGS, "ridge": RIDGE, "wall_s": wall_s, "rows": rows}
+        doc = {"command_lags": COMMAND_LAGS, "sensor_lags": args.sensor_lags, "ridge": RIDGE,
+               "wall_s": wall_s, "rows": rows}
         if args.data is not None:
             doc.update({"data": args.data, "test_share": args.test_share,
                         "scored_samples_of_each_episode": [first, stop]})
