@@ -2,9 +2,9 @@
 
 Run from the repository root: ``python3 benchmarks/sensor_information.py --json OUT``
 (options: ``--train-repeats R``, ``--test-repeats R``, ``--features D ...``,
-``--sensor-lags L ...``, ``--variants NAME ...``, ``--weights W ...``, ``--closed-loop W``,
-``--seeds S ...``; on a log of your own rig ``--data FILE`` with ``--test-share F``, see
-below).
+``--sensor-lags L ...``, ``--command-ema-s TAU ...``, ``--variants NAME ...``,
+``--weights W ...``, ``--closed-loop W``, ``--seeds S ...``; on a log of your own rig
+``--data FILE`` with ``--test-share F``, see below).
 
 Table 1's goal of 1 mm needs a running estimate closer than 1 mm (estimate_error.py).
 The controller has the sensors l_t and the commands it sent; the models also feed back
@@ -13,7 +13,8 @@ fits a regressor far larger than the paper's networks to exactly that informatio
 asks how close it gets to y_{t+1} on plants it has not seen:
 
     features x_t = [l_{t-L} for L in --sensor-lags (SENSOR_LAGS: l_t alone),
-                    u_t, u_{t-1}, u_{t-2}, u_{t-4}, ..., u_{t-128}]   (COMMAND_LAGS)
+                    u_t, u_{t-1}, u_{t-2}, u_{t-4}, ..., u_{t-128},   (COMMAND_LAGS)
+                    running means of u for --command-ema-s (COMMAND_EMA_S: none)]
     y_hat_{t+1} = W [tanh(A z_t + c), z_t, 1],   z_t = x_t standardised
 
 with A (D, features) and c drawn once (seed 0; random features) and W by ridge
@@ -38,6 +39,9 @@ estimate is there on the paths.
 ``--sensor-lags L ...`` gives the reader the sensors of past samples too, l_{t-L} for
 each L (0 to max(COMMAND_LAGS), so that the scored samples keep their history): whether
 the sensors' history, averaging their white noise, would let it read the tip better.
+``--command-ema-s TAU ...`` also gives it running means of the commands with those time
+constants (command_emas): memory longer than the lags' 1.07 s, as the twin's creep
+(relaxation times 2 s and 15 s) has.
 
 ``--data FILE`` asks the same of a log of one's own rig (a CSV or npz that
 ``nlsoft-min train`` reads) instead of the twin: the last ``--test-share`` of its
@@ -54,6 +58,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from estimate_error import rms_mm
@@ -70,6 +75,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 COMMAND_LAGS = (0, 1, 2, 4, 8, 16, 32, 64, 128)  # samples back; 128 = 1.07 s at 120 Hz
 SENSOR_LAGS = (0,)  # samples back of the sensors fed to the reader (--sensor-lags)
+COMMAND_EMA_S = ()  # time constants [s] of the commands' running means (--command-ema-s)
 RIDGE = 1e-2  # ridge weight on the standardised features
 TRAIN_SEED, TEST_SEED = 11, 12  # the collect() seeds, neither is a shipped data set's
 STAGE3_START = int(round((2 * STAGE1_SWEEP_S + STAGE2_S) / DT_S))  # sample in a repeat
@@ -83,22 +89,49 @@ VARIANTS = {  # twin parameters (plant_params overrides) of both data sets
 }
 
 
-def reader_inputs(sensors, u_rad, t, sensor_lags=SENSOR_LAGS):
-    """x_t (M, w len(sensor_lags) + m len(COMMAND_LAGS)) of the rows t (M,): the lagged
-    sensors (l_t alone by default) and the lagged commands."""
-    return np.concatenate([sensors[t - lag] for lag in sensor_lags]
-                          + [u_rad[t - lag] for lag in COMMAND_LAGS], axis=1)
+class Inputs(NamedTuple):
+    """What the reader is fed besides COMMAND_LAGS: the sensors' lags [samples] and the
+    time constants [s] of the commands' running means."""
+
+    sensor_lags: tuple = SENSOR_LAGS
+    command_ema_s: tuple = COMMAND_EMA_S
+
+
+DEFAULT_INPUTS = Inputs()  # l_t and the lagged commands alone
+
+def command_emas(u_rad, taus_s):
+    """The running means (T, m) of the commands u_rad (T, m) of one episode, one per time
+    constant tau [s]: e_t = e_{t-1} + (1 - exp(-dt / tau)) (u_t - e_{t-1}), e_0 = u_0.
+    (The twin's creep relaxes with 2 s and 15 s, longer than the lags.)"""
+    out = []
+    for tau_s in taus_s:
+        a = 1.0 - np.exp(-DT_S / tau_s)
+        e = np.empty_like(u_rad)  # (T, m)
+        e[0] = u_rad[0]
+        for t in range(1, len(u_rad)):
+            e[t] = e[t - 1] + a * (u_rad[t] - e[t - 1])
+        out.append(e)
+    return out
+
+
+def reader_inputs(sensors, u_rad, t, inputs: Inputs = DEFAULT_INPUTS):
+    """x_t (M, features) of the rows t (M,) of one episode's sensors (T, w) and commands
+    (T, m): the lagged sensors (l_t alone by default), the lagged commands and the
+    commands' running means (none by default)."""
+    return np.concatenate([sensors[t - lag] for lag in inputs.sensor_lags]
+                          + [u_rad[t - lag] for lag in COMMAND_LAGS]
+                          + [e[t] for e in command_emas(u_rad, inputs.command_ema_s)], axis=1)
 
 
 def features(dataset: data.Dataset, first: int = max(COMMAND_LAGS), stop: int | None = None,
-             sensor_lags=SENSOR_LAGS):
+             inputs: Inputs = DEFAULT_INPUTS):
     """(x_t, y_{t+1}) of the samples t = first .. stop-1 of each episode (all of them
     with COMMAND_LAGS of history and a next sample by default)."""
     xs, ys = [], []
     for a, b in dataset.episodes():
-        t = np.arange(a + first, min(b - 1, b if stop is None else a + stop))  # (M,)
-        xs.append(reader_inputs(dataset.sensors, dataset.u_rad, t, sensor_lags))
-        ys.append(dataset.position_mm[t + 1])
+        t = np.arange(first, min(b - a - 1, b - a if stop is None else stop))  # (M,) in it
+        xs.append(reader_inputs(dataset.sensors[a:b], dataset.u_rad[a:b], t, inputs))
+        ys.append(dataset.position_mm[a + t + 1])
     return np.concatenate(xs), np.concatenate(ys)
 
 
@@ -134,10 +167,10 @@ def free_run_rmse(model, dataset: data.Dataset, first: int, stop: int | None) ->
     return rms_mm(e[(k >= first) & (k < stop)])
 
 
-def closed_loop(reader, model, params, seeds, sensor_lags=SENSOR_LAGS) -> list:
+def closed_loop(reader, model, params, seeds, inputs: Inputs = DEFAULT_INPUTS) -> list:
     """``model`` tracks Table 1's paths on a twin of ``params``; per run, the RMSE [mm]
-    of the reader's (fed the sensors of ``sensor_lags``) and of the model's own estimate
-    of y_{k+1}, on the same samples."""
+    of the reader's (fed ``inputs``) and of the model's own estimate of y_{k+1}, on the
+    same samples."""
     first = max(int(round(RAMP_S / DT_S)), max(COMMAND_LAGS))
     runs = []
     for path in PATHS:
@@ -147,7 +180,7 @@ def closed_loop(reader, model, params, seeds, sensor_lags=SENSOR_LAGS) -> list:
             y = run["position_mm"][t]
             runs.append({"path": path, "seed": seed,
                          "reader_rmse_mm": rms_mm(reader(reader_inputs(
-                             run["sensors"], run["u_rad"], t, sensor_lags)) - y),
+                             run["sensors"], run["u_rad"], t, inputs)) - y),
                          "model_estimate_rmse_mm": rms_mm(run["y_hat_mm"][t] - y),
                          "tracking_rmse_mm": rms_mm(y - run["reference_mm"][t])})
     return runs
@@ -191,6 +224,10 @@ def main() -> None:
                     metavar="L",
                     help="feed the reader the sensors l_{t-L} of each of these lags "
                          f"(samples, 0 to {max(COMMAND_LAGS)}; default: l_t alone)")
+    ap.add_argument("--command-ema-s", type=float, nargs="+", default=list(COMMAND_EMA_S),
+                    metavar="TAU",
+                    help="also feed the reader running means of the commands with these "
+                         "time constants [s] (default: none)")
     ap.add_argument("--variants", nargs="+", metavar="NAME",
                     help="the twin's sensor variants to run (default: all, "
                          + ", ".join(f"'{v}'" for v in VARIANTS) + ")")
@@ -232,6 +269,9 @@ def run(args) -> None:
     if len(set(args.sensor_lags)) < len(args.sensor_lags):
         raise InputError(f"--sensor-lags {' '.join(map(str, args.sensor_lags))}: "
                          "name each lag once")
+    bad = [tau for tau in args.command_ema_s if not tau > 0.0]
+    if bad:
+        raise InputError(f"--command-ema-s {bad[0]}: a time constant is > 0 s")
     if args.variants is not None:
         if args.data is not None:
             raise InputError("--variants chooses the twin's sensors: not with --data")
@@ -256,8 +296,9 @@ def run(args) -> None:
         cases = twin_cases(args)
     rows = []
     for name, overrides, train_data, test_data, first, stop in cases:
-        train = features(train_data, sensor_lags=args.sensor_lags)
-        test = features(test_data, first, stop, args.sensor_lags)
+        inputs = Inputs(tuple(args.sensor_lags), tuple(args.command_ema_s))
+        train = features(train_data, inputs=inputs)
+        test = features(test_data, first, stop, inputs)
         if len(test[0]) == 0:
             raise InputError(f"{name}: no test sample lies in the scored range")
         readers = {D: fit(train, D) for D in args.features}
@@ -273,7 +314,7 @@ def run(args) -> None:
             row["closed_loop"] = {"weights": args.closed_loop, "features": D,
                                   "runs": closed_loop(readers[D], load_model(args.closed_loop),
                                                       plant_params(overrides), args.seeds,
-                                                      args.sensor_lags)}
+                                                      inputs)}
             for r in row["closed_loop"]["runs"]:
                 print(f"  {r['path']}, seed {r['seed']}: reader (D = {D}) "
                       f"{r['reader_rmse_mm']:.3f}, the model's estimate "
@@ -283,8 +324,9 @@ def run(args) -> None:
     wall_s = time.perf_counter() - t0
     print(f"{wall_s:.0f} s in all")
     if args.json:
-        doc = {"command_lags": COMMAND_LAGS, "sensor_lags": args.sensor_lags, "ridge": RIDGE,
-               "wall_s": wall_s, "rows": rows}
+        doc = {"command_lags": COMMAND_LAGS, "sensor_lags": args.sensor_lags,
+               "command_ema_s": args.command_ema_s, "ridge": RIDGE, "wall_s": wall_s,
+               "rows": rows}
         if args.data is not None:
             doc.update({"data": args.data, "test_share": args.test_share,
                         "scored_samples_of_each_episode": [first, stop]})
