@@ -10,32 +10,38 @@ least a Newton step on this problem has to compute, with as few NumPy calls as w
 make it, and times it on the states nlsoft-min/chain visits on the Eight, beside IPOPT's
 solve of the same states from the same warm starts, in one run:
 
-    rollout   the N calls of h at the warm start U0, with dY_hat/dU carried along in
-              forward mode (the exact derivative of the recursion, nlsoft-min's "chain"):
-              row 0 of each array holds values, rows 1..C their derivatives d/dU, and
-              every layer maps all rows in one pass (``DualModel``). Folded into the
-              weights once: the input normalisation, the first layer's biases and the
-              output scaling (the model runs on its last layer's output o, the cost
-              compares o with the reference mapped onto o); the held sensors' share of
-              the first layer's sum is computed once per step; the recursion's queues
-              are one buffer read through a sliding window (``Floor``), so nothing is
-              shifted. The GRU and LSTM start from rest, as the shipped models do.
+    rollout   the N calls of h at the warm start U0 with dY_hat/dU, the exact derivative
+              of the recursion (nlsoft-min's "chain"), by the complex step: C complex
+              rows, row c fed u = U0 + i H_CS e_c, run through the same calls as the
+              values (``FoldedModel``), give the values as real parts and the
+              derivatives times H_CS as imaginary parts, to rounding. Folded into the
+              weights once: the input normalisation, the biases (through a column that
+              stays 1), the sigmoids' halving and the output scaling (the model runs on
+              its last layer's output o, the cost compares o with the reference mapped
+              onto o). The held sensors' share of the first layer's sum is one dot per
+              step. The recursion's queues are one buffer read through sliding windows
+              made once (``Floor``), and every layer writes into arrays made once, so
+              nothing is shifted or allocated but the recurrent cells' temporaries. The
+              GRU and LSTM start from rest, as the shipped models do.
     newton    the Gauss-Newton gradient and Hessian of the output and rate terms of
-              Eq. (cost) (no barrier; Q diagonal, as the defaults), and the 2x2 Newton
-              step solved in Python floats (Nc = 1, m = 2)
-    check     the rollout without derivatives at the new U, for J there: the least a
-              step needs to know that J did not increase (the issue asks for it)
+              Eq. (cost) (no barrier; Q and Lambda diagonal, as the defaults), and the
+              2x2 Newton step solved in Python floats (Nc = 1, m = 2)
+    check     the rollout without derivatives (one real row) at the new U, for J there:
+              the least a step needs to know that J did not increase (the issue asks
+              for it)
 
 It is a floor, not a controller: it leaves out the barrier, the damping, the projection,
 the line search's other candidates, the estimate update and every check of the inputs.
-``check_floor`` first shows that its Y_hat, dY_hat/dU and J terms are nlsoft-min's, to
-FLOOR_TOL, on every state. Each state is timed once per piece (medians over the states,
-[ms]); the floor's pieces in one pass, IPOPT's solve in another (it evicts the floor's
-caches). IPOPT is timed as ``peers.IpoptSolver.solve`` alone, without the controller
-around it: a whole step adds the same controller around both, which brings the ratio
-nearer 1. So ``ipopt_over_floor`` estimates from above what a NumPy step could gain over
-IPOPT on this problem. It is an estimate, not a proof: a cleverer kernel may need fewer
-calls than this one.
+``check_floor`` first shows on every state that its Y_hat, dY_hat/dU, Newton step and J
+terms are nlsoft-min's, to FLOOR_TOL. Each state is timed once per piece (medians over
+the states, [ms]); the floor's pieces in one pass, IPOPT's solve in another (it evicts
+the floor's caches). IPOPT is timed as ``peers.IpoptSolver.solve`` alone, without the
+controller around it: a whole step adds the same controller around both, which brings
+the ratio nearer 1. So ``ipopt_over_floor`` estimates from above what a NumPy step
+could gain over IPOPT on this problem. It is an estimate, not a proof: a cleverer
+kernel may need fewer calls than this one (a first version, with derivative rows
+carried by hand and a check that ran the derivative code on empty rows, was twice as
+slow on FC).
 """
 
 from __future__ import annotations
@@ -54,147 +60,205 @@ from nlsoft_min.derivatives import horizon_derivatives
 from nlsoft_min.model import M_INPUTS, N_OUTPUTS, load_model
 from nlsoft_min.predictor import predict_horizon
 
-FLOOR_TOL = 1e-10  # max relative difference of Y_hat and dY_hat/dU to nlsoft-min's
+FLOOR_TOL = 1e-10  # max relative difference of each checked figure to nlsoft-min's
 GOAL_SPEEDUP = peers.GOAL_SPEEDUP
+H_CS = 1e-30  # the complex step: f(x + i H_CS d) = f(x) + i H_CS f'(x) d, to rounding
+WARMUP_STATES = 20  # states solved by the floor and by IPOPT before any timing
 
 
-def dual_activation(a, activation):
-    """act on row 0 of a (1 + C, u) in place, and rows 1..C times act'(row 0)."""
-    if activation == "relu":
-        a *= a[0] > 0.0  # relu'(0) = 0, as the layers
-    elif activation == "tanh":
-        t = np.tanh(a[0])
-        a[1:] *= 1.0 - t * t
-        a[0] = t
-    elif activation != "linear":
-        raise ValueError(f"activation {activation!r}: not in the floor")
+def relu(a, out):
+    """out = max(a, 0); on complex rows the derivative takes the value's branch."""
+    return np.maximum(a, 0.0, out=out)
 
 
-class DualModel:
-    """The model h on dual rows, in "o-space": its last layer's output o, with
-    y_hat = y_offset + y_scale * o [mm] (the scaling is folded into the weights).
+def linear(a, out):
+    """out = a."""
+    out[...] = a
 
-    A call takes the window w (1 + C, K (m + n)) of K = max(n_d, d_d) pairs (u_t, o_t),
-    newest first (row 0 values, rows 1..C their derivatives d/dU), and the constant row
-    c (u,) of the sensors l and the biases, and returns o (1 + C, n).
+
+ACTIVATIONS = {"relu": relu, "tanh": np.tanh, "linear": linear}  # each f(a, out=out)
+
+
+class FoldedModel:
+    """The model h with everything constant folded into its weights, on rows of inputs.
+
+    It runs in "o-space", on its last layer's output o: y_hat = y_offset + y_scale * o
+    [mm]. A call takes the window w (R, K P) of K = max(n_d, d_d) pairs, newest first,
+    each P = m + n + 1 wide: (u_t, o_t, 1). The first layer's rows of pair 0's 1 hold
+    ``c``: its biases and the share of the held sensors l, written once per step by
+    ``set_constant``. The sigmoids are 0.5 + 0.5 tanh(a / 2) with the halving in the
+    weights, and the 0.5 of the recurrent cell's output goes into the next layer's. The
+    rows may be real (values) or complex (values and, times i H_CS, derivatives): the
+    same calls compute both, for relu, tanh and the products here are analytic or, for
+    relu, take the derivative's branch with the value's.
     """
 
     def __init__(self, model):
         m, n = M_INPUTS, N_OUTPUTS
-        self.model = model
-        self.K = max(model.n_d, model.d_d)
+        self.model, self.K, self.P = model, max(model.n_d, model.d_d), m + n + 1
         first = model.layers[0]
-        weight = first.params["weight" if first.kind == "dense" else "weight_ih"]
-        bias = first.params["bias" if first.kind == "dense" else "bias_ih"].copy()
-        if first.kind == "gru":  # from rest W_hh h = 0: r and z see b_hr, b_hz in the sum
-            H = first.n_hidden
-            bias[:2 * H] += first.params["bias_hh"][:2 * H]
-            self.b_hn = first.params["bias_hh"][2 * H:]  # (H,) inside r * (...)
-        elif first.kind == "lstm":  # from rest: the gates' sums hold both biases
-            bias += first.params["bias_hh"]
+        self.kind, self.H = first.kind, getattr(first, "n_hidden", 0)
+        self.first_activation = ACTIVATIONS.get(getattr(first, "activation", None))
+        H = self.H
+        weight = first.params["weight" if self.kind == "dense" else "weight_ih"]
+        bias = first.params["bias" if self.kind == "dense" else "bias_ih"].copy()
         W = weight.T / model.x_scale[:, None]  # (p, u) on raw inputs
-        bias = bias - np.dot(model.x_offset, W)  # (u,)
-        a0, a1 = model.n_d * m, model.n_d * m + model.d_d * n
-        self.W = np.zeros((self.K * (m + n), W.shape[1]))  # (K (m + n), u) the window's rows
+        bias -= np.dot(model.x_offset, W)
+        a0 = model.n_d * m
+        self.W = np.zeros((self.K * self.P, W.shape[1]))  # (K P, u) the window's rows
         for s in range(model.n_d):  # tau slot s: u_{t-s}
-            self.W[(m + n) * s:(m + n) * s + m] = W[m * s:m * (s + 1)]
+            self.W[self.P * s:self.P * s + m] = W[m * s:m * (s + 1)]
         for s in range(model.d_d):  # alpha slot s: y_hat_{t-s} = y_offset + y_scale * o
             W_alpha = W[a0 + n * s:a0 + n * (s + 1)]  # (n, u)
-            self.W[(m + n) * s + m:(m + n) * (s + 1)] = model.y_scale[:, None] * W_alpha
+            self.W[self.P * s + m:self.P * s + m + n] = model.y_scale[:, None] * W_alpha
             bias += np.dot(model.y_offset, W_alpha)
-        self.W_l, self.bias = W[a1:], bias  # (w, u), (u,)
-        self.rest = [(layer.params["weight"].T.copy(), layer.params["bias"], layer.activation)
-                     for layer in model.layers[1:]]
+        self.W_l = W[a0 + model.d_d * n:].copy()  # (w, u) the sensors' rows
+        self.rest = [[layer.params["weight"].T.copy(), layer.params["bias"], layer.activation]
+                     for layer in model.layers[1:]]  # [W (u_in, u_out), b (u_out,), act]
+        halve = np.ones(W.shape[1])  # (u,) 0.5 on the gates' columns
+        if self.kind == "gru":  # from rest W_hh h = 0: r and z see b_hr, b_hz in the sum
+            bias[:2 * H] += first.params["bias_hh"][:2 * H]
+            halve[:2 * H] = 0.5
+            self.b_hn = 0.5 * first.params["bias_hh"][2 * H:]  # (H,) r b_hn = (1 + t_r) b_hn / 2
+            bias[2 * H:] += self.b_hn
+        elif self.kind == "lstm":  # from rest: the gates' sums hold both biases; f unused
+            bias += first.params["bias_hh"]
+            halve[:H] = halve[3 * H:] = 0.5
+        if self.kind != "dense":
+            self.rest[0][0] = 0.5 * self.rest[0][0]  # h' = (1 - t_z) n / 2, o tanh(c') as well
+        self.W *= halve
+        self.W_l *= halve
+        self.bias = bias * halve  # (u,)
+        self.c_row = m + n  # the window's row of pair 0's 1
+        self.bias_column = self.kind == "dense" and first.activation in ("relu", "linear")
+        if self.bias_column:  # a column that stays 1 carries the next layer's bias
+            self.W = np.hstack((self.W, np.zeros((len(self.W), 1))))
+            self.W[self.c_row, -1] = 1.0
+            W1, b1, act1 = self.rest[0]
+            self.rest[0] = [np.vstack((W1, b1)), None, act1]
+        self.plans = {}  # rows R and dtype -> the arrays a call of h works in
 
-    def constant(self, l):
-        """c (u,): the first layer's sum of the held sensors l (w,) and the biases."""
-        return np.dot(l, self.W_l) + self.bias
+    def plan(self, R: int, dtype):
+        """The weights in ``dtype`` and the output arrays (R, u) of each layer, made once."""
+        if (R, dtype) not in self.plans:
+            layers = [(self.W.astype(dtype), None, None)] + self.rest
+            self.plans[R, dtype] = [(W.astype(dtype), b, ACTIVATIONS.get(act),
+                                     np.zeros((R, W.shape[1]), dtype=dtype))
+                                    for W, b, act in layers]
+        return self.plans[R, dtype]
 
-    def first_layer(self, w, c):
-        """The first layer's output rows (1 + C, u)."""
-        layer = self.model.layers[0]
-        g = np.dot(w, self.W)  # (1 + C, u or 3H or 4H)
-        g[0] += c
-        if layer.kind == "dense":
-            dual_activation(g, layer.activation)
-            return g
-        H = layer.n_hidden
-        if layer.kind == "gru":  # (G1)-(G4) with h = 0
-            s = 0.5 + 0.5 * np.tanh(0.5 * g[0, :2 * H])  # (2H,) r, z
-            ds = g[1:, :2 * H] * (s * (1.0 - s))  # (C, 2H) dr, dz
-            n = np.tanh(g[0, 2 * H:] + s[:H] * self.b_hn)  # (H,)
-            dn = (g[1:, 2 * H:] + ds[:, :H] * self.b_hn) * (1.0 - n * n)  # (C, H)
-            one_z = 1.0 - s[H:]
-            return np.vstack((one_z * n, one_z * dn - ds[:, H:] * n))  # (1 + C, H)
-        s = 0.5 + 0.5 * np.tanh(0.5 * g[0])  # (4H,) i, f, g and o as sigmoids; g below
-        gt = np.tanh(g[0, 2 * H:3 * H])  # (H,) the cell candidate
-        c_new = s[:H] * gt  # (H,) from rest: c' = i * g
-        dc = (g[1:, :H] * (s[:H] * (1.0 - s[:H]))) * gt \
-            + s[:H] * (g[1:, 2 * H:3 * H] * (1.0 - gt * gt))  # (C, H)
-        tc = np.tanh(c_new)
-        o = s[3 * H:]
-        do = g[1:, 3 * H:] * (o * (1.0 - o))  # (C, H)
-        return np.vstack((o * tc, do * tc + o * (1.0 - tc * tc) * dc))  # (1 + C, H)
+    def set_constant(self, l):
+        """The first layer's rows of the 1, in every plan: its biases and the held
+        sensors l (w,)."""
+        c = np.dot(l, self.W_l) + self.bias  # (u,)
+        for plan in self.plans.values():
+            plan[0][0][self.c_row, :len(c)] = c
 
-    def step(self, w, c):
-        """One call of h: o (1 + C, n)."""
-        a = self.first_layer(w, c)
-        for W, b, activation in self.rest:
-            a = np.dot(a, W)  # (1 + C, u)
-            a[0] += b
-            dual_activation(a, activation)
-        return a
+    def call(self, w, plan, out):
+        """One call of h on the rows w (R, K P), in the arrays of ``plan``: o (R, n) into
+        ``out``."""
+        W, _, _, a = plan[0]
+        np.dot(w, W, out=a)  # (R, u [+ 1])
+        if self.kind == "dense":
+            self.first_activation(a, out=a)
+        elif self.kind == "gru":  # (G1)-(G4) with h = 0, times 2
+            H = self.H
+            t = np.tanh(a[:, :2 * H])  # (R, 2H) r = (1 + t_r) / 2, z = (1 + t_z) / 2
+            a_n = t[:, :H] * self.b_hn
+            a_n += a[:, 2 * H:]
+            a = 1.0 - t[:, H:]  # 2 (1 - z)
+            a *= np.tanh(a_n)
+        else:  # LSTM from rest, c' = i g, h' = o tanh(c'), times 2
+            H = self.H
+            t = np.tanh(a)  # (R, 4H) i, o as (1 + t) / 2; g = t
+            c = t[:, :H] + 1.0
+            c *= t[:, 2 * H:3 * H]
+            c *= 0.5
+            a = t[:, 3 * H:] + 1.0
+            a *= np.tanh(c)
+        last = plan[-1]
+        for layer in plan[1:]:
+            W, b, activation, y = layer
+            np.dot(a, W, out=y)  # (R, u_k)
+            if b is not None:
+                y += b
+            activation(y, out=out if layer is last else y)
+            a = y
 
 
 class Floor:
     """The floor of one Newton step (module docstring) for a model and ControllerConfig.
 
-    The horizon lives in one buffer B (1 + C, N + K, m + n) of pairs (u_t, o_t), time
-    running backwards (pair 0 is t = k + N): the window of call j is the K pairs from
-    t = k + j on, one slice, and its output o_{k+j+1} is written into the pair before
-    it. Nothing shifts.
+    The horizon lives in a buffer (R, N + K, P) of pairs (u_t, o_t, 1), time running
+    backwards (pair 0 is t = k + N): the window of call j is the K pairs from t = k + j
+    on, one slice, and its output o_{k+j+1} goes into the pair before it. The windows
+    and outputs are views made once. The rollout with derivatives runs on C complex rows,
+    row c with u_t = U + i H_CS e_c for t >= k; the check on one real row.
     """
 
     def __init__(self, model, config: ControllerConfig):
-        if config.Nc != 1 or np.ndim(config.Q) != 1:
-            raise ValueError("the floor is written for Nc = 1 and a diagonal Q")
-        m, n = M_INPUTS, N_OUTPUTS
+        if config.Nc != 1 or np.ndim(config.Q) != 1 or np.ndim(config.Lam) != 1:
+            raise ValueError("the floor is written for Nc = 1 and diagonal Q and Lambda")
+        m = M_INPUTS
         ctl = Controller(model, config)  # for the weights of Eq. (cost) as it uses them
         self.model, self.N = model, config.N
-        self.h = DualModel(model)
-        K, N = self.h.K, self.N
+        self.h = FoldedModel(model)
+        N, K, P = self.N, self.h.K, self.h.P
         self.y_scale = np.tile(model.y_scale, N)  # (N*n,)
         self.y_offset = np.tile(model.y_offset, N)  # (N*n,)
         self.q = np.diag(ctl.terms.Qbig) * self.y_scale ** 2  # (N*n,) Q on o, N1..N2 only
         self.lam = np.diag(ctl.terms.Lbig).copy()  # (m,)
-        self.B = np.zeros((1 + m, N + K, m + n))
-        self.B[1:, :N + 1, :m] = np.eye(m)[:, None, :]  # du_t/dU = I for t >= k (Nc = 1)
-        self.flat = self.B.reshape(1 + m, -1)  # (1 + C, (N + K)(m + n)) the same memory
+        self.Bc = np.zeros((m, N + K, P), dtype=complex)  # (C, N + K, P) the derivatives'
+        self.Bc[:, :N + 1, :m] = 1j * H_CS * np.eye(m)[:, None, :]  # du_t/dU for t >= k
+        self.B = np.zeros((1, N + K, P))  # (1, N + K, P) the check's
+        for B in (self.Bc, self.B):
+            B[:, :, -1] = 1.0
+        self.windows = [self.views(B) for B in (self.Bc, self.B)]
+        self.plans = [self.h.plan(m, complex), self.h.plan(1, float)]
+
+    def views(self, B):
+        """[(window of call j, its output's slot)] of the buffer B, j = 0 .. N-1."""
+        m, n, N, K, P = M_INPUTS, N_OUTPUTS, self.N, self.h.K, self.h.P
+        flat = B.reshape(len(B), -1)  # (R, (N + K) P) the same memory
+        return [(flat[:, P * (N - j):P * (N - j + K)], B[:, N - j - 1, m:m + n])
+                for j in range(N)]
 
     def fill(self, B, U, state):
-        """The pairs at U: u_t = U for t >= k, the past inputs and estimates before."""
+        """The values of the pairs at U: u_t = U for t >= k, before k the past inputs and
+        estimates (real parts only: a complex buffer keeps its steps)."""
         m, N, model = M_INPUTS, self.N, self.model
-        B[0, :N + 1, :m] = U
-        B[0, N + 1:N + model.n_d, :m] = state.u_past[:model.n_d - 1]
-        B[0, N:N + model.d_d, m:] = (state.y_past - model.y_offset) / model.y_scale
+        values = B.real if np.iscomplexobj(B) else B
+        values[:, :N + 1, :m] = U
+        values[:, N + 1:N + model.n_d, :m] = state.u_past[:model.n_d - 1]
+        values[:, N:N + model.d_d, m:m + N_OUTPUTS] = ((state.y_past - model.y_offset)
+                                                       / model.y_scale)
 
-    def rollout(self, U, state, rows: int = 1 + M_INPUTS):
-        """O (rows, N*n): row 0 o_{k+1..k+N}, rows 1..C their derivatives d/dU."""
-        m, n, N, K = M_INPUTS, N_OUTPUTS, self.N, self.h.K
-        B, flat = self.B[:rows], self.flat[:rows]
-        self.fill(B, U, state)
-        c = self.h.constant(state.l)
-        for j in range(N):
-            i = (m + n) * (N - j)  # the window: pairs N - j .. N - j + K - 1
-            B[:, N - j - 1, m:] = self.h.step(flat[:, i:i + K * (m + n)], c)
-        return B[:, N - 1::-1, m:].reshape(rows, N * n)
+    def rollout(self, U, state):
+        """(o (N*n,), do/dU (C, N*n)): o_{k+1..k+N} and their derivatives."""
+        m, n, N = M_INPUTS, N_OUTPUTS, self.N
+        self.fill(self.Bc, U, state)
+        self.h.set_constant(state.l)
+        call, plan = self.h.call, self.plans[0]
+        for w, out in self.windows[0]:
+            call(w, plan, out)
+        O = self.Bc[:, N - 1::-1, m:m + n].reshape(m, N * n)  # (C, N*n)
+        return O[0].real, O.imag * (1.0 / H_CS)
+
+    def values(self, U, state):
+        """o_{k+1..k+N} (N*n,) at U, without derivatives (after ``rollout`` of the same
+        state, whose constant row it reuses)."""
+        m, n, N = M_INPUTS, N_OUTPUTS, self.N
+        self.fill(self.B, U, state)
+        call, plan = self.h.call, self.plans[1]
+        for w, out in self.windows[1]:
+            call(w, plan, out)
+        return self.B[0, N - 1::-1, m:m + n].reshape(N * n)
 
     def newton(self, U, state):
         """U + dU from the Gauss-Newton gradient and Hessian at U (output and rate terms)."""
-        O = self.rollout(U, state)
-        D = O[1:]  # (C, N*n)
+        o, D = self.rollout(U, state)  # (N*n,), (C, N*n)
         qD = D * self.q
-        e = O[0] - (state.ref - self.y_offset) / self.y_scale  # (N*n,) on o
+        e = o - (state.ref - self.y_offset) / self.y_scale  # (N*n,) on o
         du = U - state.u_prev  # (m,)
         g = (np.dot(qD, e) + self.lam * du).tolist()  # half the gradient
         H = np.dot(qD, D.T).tolist()  # half the Hessian (C, C)
@@ -206,7 +270,7 @@ class Floor:
 
     def check(self, U, state) -> float:
         """J's output and rate terms at U, from a rollout without derivatives."""
-        e = self.rollout(U, state, 1)[0] - (state.ref - self.y_offset) / self.y_scale
+        e = self.values(U, state) - (state.ref - self.y_offset) / self.y_scale
         du = U - state.u_prev
         return float(np.dot(e * self.q, e) + np.dot(du * self.lam, du))
 
@@ -217,24 +281,31 @@ class Floor:
 
 
 def check_floor(floor: Floor, problem, states, starts) -> dict:
-    """Max relative difference of the floor's Y_hat, dY_hat/dU and J terms (``check``)
-    to nlsoft-min's (its predictor, "chain" and CostTerms' matrices) over the given
-    states and warm starts; ValueError above FLOOR_TOL."""
+    """Max relative difference of the floor's Y_hat, dY_hat/dU, Newton step and J terms
+    (``check``) to nlsoft-min's (its predictor, "chain", and the Gauss-Newton step and
+    J terms from CostTerms' matrices, solved by np.linalg.solve) over the given states
+    and warm starts; ValueError above FLOOR_TOL."""
     c, t = problem.config, problem.terms
-    worst = {"y_hat": 0.0, "dy_hat_du": 0.0, "J_output_rate": 0.0}
+    worst = {"y_hat": 0.0, "dy_hat_du": 0.0, "newton_U": 0.0, "J_output_rate": 0.0}
     for state, U0 in zip(states, starts):
         Y_ref, X = predict_horizon(problem.model, U0[None, :], state.u_past, state.y_past,
                                    state.l, c.N, c.Nc)
         D_ref, _ = horizon_derivatives(problem.model, X, c.Nc, "chain", c.eps, problem.S_list)
         e, du = Y_ref[0] - state.ref, U0 - state.u_prev
+        g = np.dot(D_ref.T, np.dot(t.Qbig, e)) + np.dot(t.Lbig, du)
+        H = np.dot(D_ref.T, np.dot(t.Qbig, D_ref)) + t.Lbig
         J_ref = np.dot(e, np.dot(t.Qbig, e)) + np.dot(du, np.dot(t.Lbig, du))
-        O = floor.rollout(U0, state)
-        Y, D = floor.y_offset + floor.y_scale * O[0], floor.y_scale * O[1:]
-        for key, mine, ref in (("y_hat", Y, Y_ref[0]), ("dy_hat_du", D, D_ref.T),
-                               ("J_output_rate", floor.check(U0, state), J_ref)):
+        o, D = floor.rollout(U0, state)
+        figures = (("y_hat", floor.y_offset + floor.y_scale * o, Y_ref[0]),
+                   ("dy_hat_du", floor.y_scale * D, D_ref.T),
+                   ("newton_U", floor.newton(U0, state), U0 - np.linalg.solve(H, g)),
+                   ("J_output_rate", floor.check(U0, state), J_ref))
+        for key, mine, ref in figures:
             worst[key] = max(worst[key], float(np.max(np.abs(mine - ref)) / np.max(np.abs(ref))))
-    if max(worst.values()) > FLOOR_TOL:
-        raise ValueError(f"the floor does not compute nlsoft-min's rollout: {worst}")
+    bad = {key: value for key, value in worst.items() if value > FLOOR_TOL}
+    if bad:
+        raise ValueError(f"the floor does not compute nlsoft-min's rollout: {bad} over "
+                         f"{FLOOR_TOL:g}")
     return worst
 
 
@@ -256,7 +327,7 @@ def benchmark_model(name: str, seed: int, seconds: float | None, log) -> dict:
     floor = Floor(model, config)
     agreement = check_floor(floor, problem, states, starts)
     ipopt = peers.IpoptSolver(problem)
-    for state, U0 in zip(states[:20], starts[:20]):  # warm-up of both
+    for state, U0 in zip(states[:WARMUP_STATES], starts[:WARMUP_STATES]):  # warm-up
         floor.step(U0, state)
         ipopt.solve(U0, state)
     ms = {key: [] for key in ("rollout", "rollout_newton", "floor_step", "ipopt_solve")}
