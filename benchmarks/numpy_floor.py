@@ -6,8 +6,8 @@ benchmarks/requirements.txt; options ``--models``, ``--seed``, ``--seconds``).
 The issue's goal is nlsoft-min at least 20x faster per step than CasADi + IPOPT
 (peers.py). nlsoft-min's step is a sequence of small NumPy calls, and on arrays of a few
 dozen numbers a call costs its overhead, not its arithmetic. So this script writes the
-least a Newton step on this problem has to compute, with as few NumPy calls as we could
-make it, and times it on the states nlsoft-min/chain visits on the Eight, beside IPOPT's
+least a Newton step on this problem has to compute, with as few NumPy calls as we
+managed, and times it on the states nlsoft-min/chain visits on the Eight, beside IPOPT's
 solve of the same states from the same warm starts, in one run:
 
     rollout   the N calls of h at the warm start U0 with dY_hat/dU, the exact derivative
@@ -20,9 +20,9 @@ solve of the same states from the same warm starts, in one run:
               its last layer's output o, the cost compares o with the reference mapped
               onto o). The held sensors' share of the first layer's sum is one dot per
               step. The recursion's queues are one buffer read through sliding windows
-              made once (``Floor``), and every layer writes into arrays made once, so
-              nothing is shifted or allocated but the recurrent cells' temporaries. The
-              GRU and LSTM start from rest, as the shipped models do.
+              made once (``Floor``), and every call writes into arrays made once, so
+              nothing is shifted or allocated per call. The GRU and LSTM start from
+              rest, as the shipped models do (the LSTM's idle forget gate dropped).
     newton    the Gauss-Newton gradient and Hessian of the output and rate terms of
               Eq. (cost) (no barrier; Q and Lambda diagonal, as the defaults), and the
               2x2 Newton step solved in Python floats (Nc = 1, m = 2)
@@ -33,12 +33,13 @@ solve of the same states from the same warm starts, in one run:
 It is a floor, not a controller: it leaves out the barrier, the damping, the projection,
 the line search's other candidates, the estimate update and every check of the inputs.
 ``check_floor`` first shows on every state that its Y_hat, dY_hat/dU, Newton step and J
-terms are nlsoft-min's, to FLOOR_TOL. Each state is timed once per piece (medians over
+terms are nlsoft-min's, to FLOOR_TOL, at the warm start and at a U away from it (where
+the rate terms count). Each state is timed once per piece (medians over
 the states, [ms]); the floor's pieces in one pass, IPOPT's solve in another (it evicts
 the floor's caches). IPOPT is timed as ``peers.IpoptSolver.solve`` alone, without the
 controller around it: a whole step adds the same controller around both, which brings
-the ratio nearer 1. So ``ipopt_over_floor`` estimates from above what a NumPy step
-could gain over IPOPT on this problem. It is an estimate, not a proof: a cleverer
+the ratio nearer 1. So ``ipopt_over_floor`` estimates what a NumPy step could gain at
+most over IPOPT on this problem. It is an estimate, not a proof: a cleverer
 kernel may need fewer calls than this one (a first version, with derivative rows
 carried by hand and a check that ran the derivative code on empty rows, was twice as
 slow on FC).
@@ -66,124 +67,179 @@ H_CS = 1e-30  # the complex step: f(x + i H_CS d) = f(x) + i H_CS f'(x) d, to ro
 WARMUP_STATES = 20  # states solved by the floor and by IPOPT before any timing
 
 
-def relu(a, out):
-    """out = max(a, 0); on complex rows the derivative takes the value's branch."""
-    return np.maximum(a, 0.0, out=out)
+RELU, TANH = (np.maximum, (0.0,)), (np.tanh, ())  # (ufunc, its other arguments)
+ACTIVATIONS = {"relu": RELU, "tanh": TANH, "linear": None}  # the layers' the floor runs
+# What a column that must stay 1 through its layer's activation holds before it: relu
+# and linear keep 1, and tanh(40) is 1.0 exactly in float64, so the activation can run
+# on the whole contiguous array (on a view without that column it cost 0.7 us a call).
+ONE_BEFORE = {None: 1.0, RELU: 1.0, TANH: 40.0}
 
 
-def linear(a, out):
-    """out = a."""
-    out[...] = a
-
-
-ACTIVATIONS = {"relu": relu, "tanh": np.tanh, "linear": linear}  # each f(a, out=out)
+def activation_of(layer):
+    """The layer's activation as (ufunc, arguments), None for linear; ValueError else."""
+    if layer.activation not in ACTIVATIONS:
+        raise ValueError(f"activation {layer.activation!r}: not in the floor")
+    return ACTIVATIONS[layer.activation]
 
 
 class FoldedModel:
-    """The model h with everything constant folded into its weights, on rows of inputs.
+    """The model h with everything constant folded into its weights, run on rows of
+    inputs in arrays made once.
 
     It runs in "o-space", on its last layer's output o: y_hat = y_offset + y_scale * o
     [mm]. A call takes the window w (R, K P) of K = max(n_d, d_d) pairs, newest first,
-    each P = m + n + 1 wide: (u_t, o_t, 1). The first layer's rows of pair 0's 1 hold
-    ``c``: its biases and the share of the held sensors l, written once per step by
-    ``set_constant``. The sigmoids are 0.5 + 0.5 tanh(a / 2) with the halving in the
-    weights, and the 0.5 of the recurrent cell's output goes into the next layer's. The
-    rows may be real (values) or complex (values and, times i H_CS, derivatives): the
-    same calls compute both, for relu, tanh and the products here are analytic or, for
-    relu, take the derivative's branch with the value's.
+    each P = m + n + 1 wide: (u_t, o_t, 1). The first layer's row of pair 0's 1 holds
+    ``c``, its biases and the share of the held sensors l, written once per step by
+    ``set_constant``. Every later layer's bias rides on a column that stays 1 (the
+    activations run on the other columns). The sigmoids are 0.5 + 0.5 tanh(a / 2) with
+    the halving in the weights, and the 0.5 of the recurrent cell's output goes into
+    the next layer's; the LSTM's forget gate, idle from rest, is dropped. The rows may
+    be real (values) or complex (values and, times i H_CS, derivatives): the same calls
+    compute both, for tanh and the products are analytic and relu, np.maximum on complex
+    numbers, takes the branch of the real part (a tie at exactly 0 would give the
+    derivative 1 where nlsoft-min takes 0).
     """
 
     def __init__(self, model):
         m, n = M_INPUTS, N_OUTPUTS
+        if len(model.layers) < 2 or model.layers[-1].kind != "dense":
+            raise ValueError("the floor is written for models whose later layers are dense")
         self.model, self.K, self.P = model, max(model.n_d, model.d_d), m + n + 1
         first = model.layers[0]
-        self.kind, self.H = first.kind, getattr(first, "n_hidden", 0)
-        self.first_activation = ACTIVATIONS.get(getattr(first, "activation", None))
-        H = self.H
+        self.kind, H = first.kind, getattr(first, "n_hidden", 0)
         weight = first.params["weight" if self.kind == "dense" else "weight_ih"]
         bias = first.params["bias" if self.kind == "dense" else "bias_ih"].copy()
         W = weight.T / model.x_scale[:, None]  # (p, u) on raw inputs
         bias -= np.dot(model.x_offset, W)
         a0 = model.n_d * m
-        self.W = np.zeros((self.K * self.P, W.shape[1]))  # (K P, u) the window's rows
+        W0 = np.zeros((self.K * self.P, W.shape[1]))  # (K P, u) the window's rows
         for s in range(model.n_d):  # tau slot s: u_{t-s}
-            self.W[self.P * s:self.P * s + m] = W[m * s:m * (s + 1)]
+            W0[self.P * s:self.P * s + m] = W[m * s:m * (s + 1)]
         for s in range(model.d_d):  # alpha slot s: y_hat_{t-s} = y_offset + y_scale * o
             W_alpha = W[a0 + n * s:a0 + n * (s + 1)]  # (n, u)
-            self.W[self.P * s + m:self.P * s + m + n] = model.y_scale[:, None] * W_alpha
+            W0[self.P * s + m:self.P * s + m + n] = model.y_scale[:, None] * W_alpha
             bias += np.dot(model.y_offset, W_alpha)
-        self.W_l = W[a0 + model.d_d * n:].copy()  # (w, u) the sensors' rows
-        self.rest = [[layer.params["weight"].T.copy(), layer.params["bias"], layer.activation]
-                     for layer in model.layers[1:]]  # [W (u_in, u_out), b (u_out,), act]
-        halve = np.ones(W.shape[1])  # (u,) 0.5 on the gates' columns
-        if self.kind == "gru":  # from rest W_hh h = 0: r and z see b_hr, b_hz in the sum
+        W_l = W[a0 + model.d_d * n:]  # (w, u) the sensors' rows
+        cell_scale = 0.5  # a recurrent cell's output comes out doubled
+        if self.kind == "dense":
+            self.first_activation = activation_of(first)
+            columns, halve, cell_scale = np.arange(W.shape[1]), np.ones(W.shape[1]), 1.0
+        elif self.kind == "gru":  # from rest W_hh h = 0: r and z see b_hr, b_hz in the sum
+            columns, halve = np.arange(3 * H), np.r_[np.full(2 * H, 0.5), np.ones(H)]
             bias[:2 * H] += first.params["bias_hh"][:2 * H]
-            halve[:2 * H] = 0.5
             self.b_hn = 0.5 * first.params["bias_hh"][2 * H:]  # (H,) r b_hn = (1 + t_r) b_hn / 2
             bias[2 * H:] += self.b_hn
-        elif self.kind == "lstm":  # from rest: the gates' sums hold both biases; f unused
+        elif self.kind == "lstm":  # from rest: c' = i g, h' = o tanh(c'); f is idle
             bias += first.params["bias_hh"]
-            halve[:H] = halve[3 * H:] = 0.5
-        if self.kind != "dense":
-            self.rest[0][0] = 0.5 * self.rest[0][0]  # h' = (1 - t_z) n / 2, o tanh(c') as well
-        self.W *= halve
-        self.W_l *= halve
-        self.bias = bias * halve  # (u,)
+            columns = np.r_[0:H, 2 * H:4 * H]  # i, g, o
+            halve = np.r_[np.full(H, 0.5), np.ones(H), np.full(H, 0.5)]
+        else:
+            raise ValueError(f"layer {self.kind!r}: not in the floor")
+        self.W0 = W0[:, columns] * halve  # (K P, u')
+        self.W_l = W_l[:, columns] * halve  # (w, u')
+        self.bias = bias[columns] * halve  # (u',)
         self.c_row = m + n  # the window's row of pair 0's 1
-        self.bias_column = self.kind == "dense" and first.activation in ("relu", "linear")
-        if self.bias_column:  # a column that stays 1 carries the next layer's bias
-            self.W = np.hstack((self.W, np.zeros((len(self.W), 1))))
-            self.W[self.c_row, -1] = 1.0
-            W1, b1, act1 = self.rest[0]
-            self.rest[0] = [np.vstack((W1, b1)), None, act1]
-        self.plans = {}  # rows R and dtype -> the arrays a call of h works in
+        if self.kind == "dense":  # a column that stays 1, for the next layer's bias
+            self.W0 = np.hstack((self.W0, np.zeros((len(self.W0), 1))))
+            self.W0[self.c_row, -1] = ONE_BEFORE[self.first_activation]
+        self.later = []  # [(W (u_in + 1, u_out [+ 1]), activation)]: bias rows, 1 columns
+        for k, layer in enumerate(model.layers[1:], start=1):
+            W_k = np.vstack((layer.params["weight"].T * (cell_scale if k == 1 else 1.0),
+                             layer.params["bias"]))  # (u_in + 1, u_out)
+            if k < len(model.layers) - 1:  # not the last: keep a 1 for the next bias
+                W_k = np.hstack((W_k, np.zeros((len(W_k), 1))))
+                W_k[-1, -1] = ONE_BEFORE[activation_of(layer)]
+            self.later.append((W_k, activation_of(layer)))
+        self.programs = []  # the arrays of every program made, for set_constant
 
-    def plan(self, R: int, dtype):
-        """The weights in ``dtype`` and the output arrays (R, u) of each layer, made once."""
-        if (R, dtype) not in self.plans:
-            layers = [(self.W.astype(dtype), None, None)] + self.rest
-            self.plans[R, dtype] = [(W.astype(dtype), b, ACTIVATIONS.get(act),
-                                     np.zeros((R, W.shape[1]), dtype=dtype))
-                                    for W, b, act in layers]
-        return self.plans[R, dtype]
+    def program(self, R: int, dtype):
+        """The weights in ``dtype`` and the arrays (R, ...) a call works in, made once."""
+        H = getattr(self.model.layers[0], "n_hidden", 0)
+        W0 = self.W0.astype(dtype)
+        g = np.zeros((R, W0.shape[1]), dtype)  # (R, u') the first layer's sums
+        if self.kind == "dense":
+            cell = ()
+            a = g  # its output is its sums, activated in place
+        else:
+            a = np.zeros((R, H + 1), dtype)  # (R, H + 1) h' and a 1
+            a[:, H] = 1.0
+            gates = 2 * H if self.kind == "gru" else 3 * H  # the tanh of r, z / of i, g, o
+            cell = (np.zeros((R, gates), dtype), np.zeros((R, H), dtype))  # t, and n / c
+        later = []
+        for W_k, activation in self.later:
+            y = np.zeros((R, W_k.shape[1]), dtype)
+            later.append((W_k.astype(dtype), y, activation))
+        program = (W0, g, cell, a, later)
+        self.programs.append(program)
+        return program
 
     def set_constant(self, l):
-        """The first layer's rows of the 1, in every plan: its biases and the held
+        """The first layer's row of the 1, in every program: its biases and the held
         sensors l (w,)."""
-        c = np.dot(l, self.W_l) + self.bias  # (u,)
-        for plan in self.plans.values():
-            plan[0][0][self.c_row, :len(c)] = c
+        c = np.dot(l, self.W_l) + self.bias  # (u',)
+        for program in self.programs:
+            program[0][self.c_row, :len(c)] = c
 
-    def call(self, w, plan, out):
-        """One call of h on the rows w (R, K P), in the arrays of ``plan``: o (R, n) into
-        ``out``."""
-        W, _, _, a = plan[0]
-        np.dot(w, W, out=a)  # (R, u [+ 1])
-        if self.kind == "dense":
-            self.first_activation(a, out=a)
-        elif self.kind == "gru":  # (G1)-(G4) with h = 0, times 2
-            H = self.H
-            t = np.tanh(a[:, :2 * H])  # (R, 2H) r = (1 + t_r) / 2, z = (1 + t_z) / 2
-            a_n = t[:, :H] * self.b_hn
-            a_n += a[:, 2 * H:]
-            a = 1.0 - t[:, H:]  # 2 (1 - z)
-            a *= np.tanh(a_n)
-        else:  # LSTM from rest, c' = i g, h' = o tanh(c'), times 2
-            H = self.H
-            t = np.tanh(a)  # (R, 4H) i, o as (1 + t) / 2; g = t
-            c = t[:, :H] + 1.0
-            c *= t[:, 2 * H:3 * H]
-            c *= 0.5
-            a = t[:, 3 * H:] + 1.0
-            a *= np.tanh(c)
-        last = plan[-1]
-        for layer in plan[1:]:
-            W, b, activation, y = layer
-            np.dot(a, W, out=y)  # (R, u_k)
-            if b is not None:
-                y += b
-            activation(y, out=out if layer is last else y)
-            a = y
+    def rollout(self, windows, program):
+        """The N calls of h, each on its window (R, K P), o (R, n) into its output slot.
+        One loop per kind of first layer, so that no call tests the kind."""
+        W0, g, cell, a, later = program
+        dot, tanh, mul, add = np.dot, np.tanh, np.multiply, np.add
+        (W_last, y_last, last), mid = later[-1], later[:-1]
+        act_last, args_last = last or (None, ())
+        H = a.shape[1] - 1
+
+        def rest(x, out):
+            """The dense layers after the first, from its output x."""
+            for W_k, y, (act, args) in mid:
+                dot(x, W_k, out=y)
+                act(y, *args, out=y)
+                x = y
+            dot(x, W_last, out=y_last)
+            if act_last is None:
+                out[...] = y_last
+            else:
+                act_last(y_last, *args_last, out=out)
+
+        if self.kind == "gru":  # (G1)-(G4) with h = 0, times 2
+            t, n = cell
+            t_r, t_z, g_rz, g_n, h = t[:, :H], t[:, H:], g[:, :2 * H], g[:, 2 * H:], a[:, :H]
+            for w, out in windows:
+                dot(w, W0, out=g)
+                tanh(g_rz, out=t)  # r = (1 + t_r) / 2, z = (1 + t_z) / 2
+                mul(t_r, self.b_hn, out=n)
+                add(n, g_n, out=n)
+                tanh(n, out=n)
+                np.subtract(1.0, t_z, out=h)  # 2 (1 - z)
+                mul(h, n, out=h)
+                rest(a, out)
+        elif self.kind == "lstm":  # c' = i g, h' = o tanh(c'), times 2
+            t, c = cell
+            t_i, t_g, t_o, h = t[:, :H], t[:, H:2 * H], t[:, 2 * H:], a[:, :H]
+            for w, out in windows:
+                dot(w, W0, out=g)
+                tanh(g, out=t)  # i, o = (1 + t) / 2; g = t
+                add(t_i, 1.0, out=c)
+                mul(c, t_g, out=c)
+                mul(c, 0.5, out=c)
+                tanh(c, out=c)
+                add(t_o, 1.0, out=h)
+                mul(h, c, out=h)
+                rest(a, out)
+        elif mid or act_last is None or self.first_activation is None:
+            act0, args0 = self.first_activation or (None, ())
+            for w, out in windows:
+                dot(w, W0, out=g)
+                if act0 is not None:
+                    act0(g, *args0, out=g)
+                rest(a, out)
+        else:  # FC's shape, Dense(act) -> Dense(act): written out, the fastest
+            act0, args0 = self.first_activation
+            for w, out in windows:
+                dot(w, W0, out=g)
+                act0(g, *args0, out=g)
+                dot(g, W_last, out=y_last)
+                act_last(y_last, *args_last, out=out)
 
 
 class Floor:
@@ -199,6 +255,8 @@ class Floor:
     def __init__(self, model, config: ControllerConfig):
         if config.Nc != 1 or np.ndim(config.Q) != 1 or np.ndim(config.Lam) != 1:
             raise ValueError("the floor is written for Nc = 1 and diagonal Q and Lambda")
+        if M_INPUTS != 2:
+            raise ValueError("the floor's Newton step solves 2 x 2 (m = 2)")
         m = M_INPUTS
         ctl = Controller(model, config)  # for the weights of Eq. (cost) as it uses them
         self.model, self.N = model, config.N
@@ -208,13 +266,13 @@ class Floor:
         self.y_offset = np.tile(model.y_offset, N)  # (N*n,)
         self.q = np.diag(ctl.terms.Qbig) * self.y_scale ** 2  # (N*n,) Q on o, N1..N2 only
         self.lam = np.diag(ctl.terms.Lbig).copy()  # (m,)
-        self.Bc = np.zeros((m, N + K, P), dtype=complex)  # (C, N + K, P) the derivatives'
-        self.Bc[:, :N + 1, :m] = 1j * H_CS * np.eye(m)[:, None, :]  # du_t/dU for t >= k
-        self.B = np.zeros((1, N + K, P))  # (1, N + K, P) the check's
-        for B in (self.Bc, self.B):
+        self.B_dual = np.zeros((m, N + K, P), dtype=complex)  # (C, N + K, P) derivatives'
+        self.B_dual[:, :N + 1, :m] = 1j * H_CS * np.eye(m)[:, None, :]  # du_t/dU, t >= k
+        self.B_value = np.zeros((1, N + K, P))  # (1, N + K, P) the check's
+        for B in (self.B_dual, self.B_value):
             B[:, :, -1] = 1.0
-        self.windows = [self.views(B) for B in (self.Bc, self.B)]
-        self.plans = [self.h.plan(m, complex), self.h.plan(1, float)]
+        self.windows_dual, self.windows_value = self.views(self.B_dual), self.views(self.B_value)
+        self.program_dual, self.program_value = self.h.program(m, complex), self.h.program(1, float)
 
     def views(self, B):
         """[(window of call j, its output's slot)] of the buffer B, j = 0 .. N-1."""
@@ -236,23 +294,19 @@ class Floor:
     def rollout(self, U, state):
         """(o (N*n,), do/dU (C, N*n)): o_{k+1..k+N} and their derivatives."""
         m, n, N = M_INPUTS, N_OUTPUTS, self.N
-        self.fill(self.Bc, U, state)
+        self.fill(self.B_dual, U, state)
         self.h.set_constant(state.l)
-        call, plan = self.h.call, self.plans[0]
-        for w, out in self.windows[0]:
-            call(w, plan, out)
-        O = self.Bc[:, N - 1::-1, m:m + n].reshape(m, N * n)  # (C, N*n)
+        self.h.rollout(self.windows_dual, self.program_dual)
+        O = self.B_dual[:, N - 1::-1, m:m + n].reshape(m, N * n)  # (C, N*n)
         return O[0].real, O.imag * (1.0 / H_CS)
 
     def values(self, U, state):
         """o_{k+1..k+N} (N*n,) at U, without derivatives (after ``rollout`` of the same
         state, whose constant row it reuses)."""
         m, n, N = M_INPUTS, N_OUTPUTS, self.N
-        self.fill(self.B, U, state)
-        call, plan = self.h.call, self.plans[1]
-        for w, out in self.windows[1]:
-            call(w, plan, out)
-        return self.B[0, N - 1::-1, m:m + n].reshape(N * n)
+        self.fill(self.B_value, U, state)
+        self.h.rollout(self.windows_value, self.program_value)
+        return self.B_value[0, N - 1::-1, m:m + n].reshape(N * n)
 
     def newton(self, U, state):
         """U + dU from the Gauss-Newton gradient and Hessian at U (output and rate terms)."""
@@ -281,27 +335,31 @@ class Floor:
 
 
 def check_floor(floor: Floor, problem, states, starts) -> dict:
-    """Max relative difference of the floor's Y_hat, dY_hat/dU, Newton step and J terms
-    (``check``) to nlsoft-min's (its predictor, "chain", and the Gauss-Newton step and
-    J terms from CostTerms' matrices, solved by np.linalg.solve) over the given states
-    and warm starts; ValueError above FLOOR_TOL."""
+    """Max relative difference of the floor's Y_hat, dY_hat/dU, Newton step dU and J
+    terms (``check``) to nlsoft-min's (its predictor, "chain", and the Gauss-Newton step
+    and J terms from CostTerms' matrices, solved by np.linalg.solve) over the given
+    states, at each warm start U0 and at U0 + CHECK_DU_RAD (the warm start equals the
+    last command, so only there do the rate terms count); ValueError above FLOOR_TOL."""
     c, t = problem.config, problem.terms
-    worst = {"y_hat": 0.0, "dy_hat_du": 0.0, "newton_U": 0.0, "J_output_rate": 0.0}
+    worst = {"y_hat": 0.0, "dy_hat_du": 0.0, "newton_dU": 0.0, "J_output_rate": 0.0}
     for state, U0 in zip(states, starts):
-        Y_ref, X = predict_horizon(problem.model, U0[None, :], state.u_past, state.y_past,
-                                   state.l, c.N, c.Nc)
-        D_ref, _ = horizon_derivatives(problem.model, X, c.Nc, "chain", c.eps, problem.S_list)
-        e, du = Y_ref[0] - state.ref, U0 - state.u_prev
-        g = np.dot(D_ref.T, np.dot(t.Qbig, e)) + np.dot(t.Lbig, du)
-        H = np.dot(D_ref.T, np.dot(t.Qbig, D_ref)) + t.Lbig
-        J_ref = np.dot(e, np.dot(t.Qbig, e)) + np.dot(du, np.dot(t.Lbig, du))
-        o, D = floor.rollout(U0, state)
-        figures = (("y_hat", floor.y_offset + floor.y_scale * o, Y_ref[0]),
-                   ("dy_hat_du", floor.y_scale * D, D_ref.T),
-                   ("newton_U", floor.newton(U0, state), U0 - np.linalg.solve(H, g)),
-                   ("J_output_rate", floor.check(U0, state), J_ref))
-        for key, mine, ref in figures:
-            worst[key] = max(worst[key], float(np.max(np.abs(mine - ref)) / np.max(np.abs(ref))))
+        for U in (U0, U0 + np.array(peers.CHECK_DU_RAD)):
+            Y_ref, X = predict_horizon(problem.model, U[None, :], state.u_past,
+                                       state.y_past, state.l, c.N, c.Nc)
+            D_ref, _ = horizon_derivatives(problem.model, X, c.Nc, "chain", c.eps,
+                                           problem.S_list)
+            e, du = Y_ref[0] - state.ref, U - state.u_prev
+            g = np.dot(D_ref.T, np.dot(t.Qbig, e)) + np.dot(t.Lbig, du)
+            H = np.dot(D_ref.T, np.dot(t.Qbig, D_ref)) + t.Lbig
+            J_ref = np.dot(e, np.dot(t.Qbig, e)) + np.dot(du, np.dot(t.Lbig, du))
+            o, D = floor.rollout(U, state)
+            figures = (("y_hat", floor.y_offset + floor.y_scale * o, Y_ref[0]),
+                       ("dy_hat_du", floor.y_scale * D, D_ref.T),
+                       ("newton_dU", floor.newton(U, state) - U, -np.linalg.solve(H, g)),
+                       ("J_output_rate", floor.check(U, state), J_ref))
+            for key, mine, ref in figures:
+                worst[key] = max(worst[key],
+                                 float(np.max(np.abs(mine - ref)) / np.max(np.abs(ref))))
     bad = {key: value for key, value in worst.items() if value > FLOOR_TOL}
     if bad:
         raise ValueError(f"the floor does not compute nlsoft-min's rollout: {bad} over "
@@ -362,7 +420,8 @@ def main() -> None:
                     help="length of the Eight [s]; default the path's own (20 s)")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    results = {"environment": peers.environment(), "config": vars(ControllerConfig()).copy(),
+    results = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+               "environment": peers.environment(), "config": vars(ControllerConfig()).copy(),
                "seed": args.seed, "goal_speedup": GOAL_SPEEDUP, "models": {}}
     with threadpool_limits(1):  # one control loop, one core, as peers.py
         for name in args.models:

@@ -35,7 +35,7 @@ def test_floor_is_nlsoft_min_rollout(name):
     problem, states, starts = loop_states(name)
     floor = numpy_floor.Floor(problem.model, problem.config)
     worst = numpy_floor.check_floor(floor, problem, states, starts)  # raises above FLOOR_TOL
-    assert set(worst) == {"y_hat", "dy_hat_du", "newton_U", "J_output_rate"}
+    assert set(worst) == {"y_hat", "dy_hat_du", "newton_dU", "J_output_rate"}
     assert max(worst.values()) <= numpy_floor.FLOOR_TOL
 
 
@@ -53,7 +53,18 @@ def test_check_floor_catches_a_wrong_derivative(name):
     """A complex step one part in a million too long scales dY_hat/dU alone: it fails."""
     problem, states, starts = loop_states(name)
     floor = numpy_floor.Floor(problem.model, problem.config)
-    floor.Bc[:, :floor.N + 1, :M_INPUTS] *= 1.0 + 1e-6
+    floor.B_dual[:, :floor.N + 1, :M_INPUTS] *= 1.0 + 1e-6
     with pytest.raises(ValueError, match="does not compute") as error:
         numpy_floor.check_floor(floor, problem, states, starts)
     assert "'dy_hat_du'" in str(error.value) and "'y_hat'" not in str(error.value)
+
+
+def test_check_floor_catches_a_wrong_rate_weight():
+    """Lambda one part in a million off fails: check_floor also checks at a U away from
+    the last command, where the rate terms of g and J are not zero."""
+    problem, states, starts = loop_states("fc")
+    floor = numpy_floor.Floor(problem.model, problem.config)
+    floor.lam = floor.lam * (1.0 + 1e-6)
+    with pytest.raises(ValueError, match="does not compute") as error:
+        numpy_floor.check_floor(floor, problem, states, starts)
+    assert "'J_output_rate'" in str(error.value)
