@@ -470,8 +470,10 @@ def _read_block_file(path: str) -> str:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot read ({getattr(e, 'strerror', None) or e})") from None
-    if text.count(TABLE_BEGIN) != 1 or text.count(TABLE_END) != 1:
-        raise InputError(f"{path}: needs one {TABLE_BEGIN} and one {TABLE_END} line")
+    if (text.count(TABLE_BEGIN) != 1 or text.count(TABLE_END) != 1
+            or text.index(TABLE_END) < text.index(TABLE_BEGIN)):
+        raise InputError(f"{path}: needs one {TABLE_BEGIN} line and, after it, one "
+                         f"{TABLE_END} line")
     return text
 
 

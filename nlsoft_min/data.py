@@ -436,8 +436,14 @@ def _load_npz(path: Path) -> np.ndarray:
     """(T, 17) table in COLUMNS order from arrays t, u, l, y; InputError on any problem."""
     _check_npz_sizes(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):  # one .npy array, not an archive
+            raise InputError(f"{path}: a single .npy array, not a .npz archive (expected "
+                             "numeric arrays t, u, l, y as written by numpy.savez)")
+        with z:
             arrays = {name: z[name] for name in z.files}
+    except InputError:  # an InputError is a ValueError, which NPZ_ERRORS holds
+        raise
     except NPZ_ERRORS as e:
         raise InputError(
             f"{path}: not a valid .npz file (expected numeric arrays t, u, l, y "

@@ -24,7 +24,8 @@ def shipped_weights(name: str) -> Path:
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, binary: bool = False):
     """Open a temporary file beside ``path``; on success it replaces ``path`` atomically
-    (or, if ``path`` is a symlink, the file it points to).
+    (or, if ``path`` is a symlink, the file it points to). A read-only ``path`` is not
+    replaced.
 
     The temporary file sits in the same folder (os.replace cannot cross file systems),
     under a unique name, opened with "x" so it never overwrites anything; its mode
@@ -62,7 +63,8 @@ def check_folder(name, folder) -> Path:
 
 def check_writable(name, path) -> None:
     """InputError naming ``name`` unless ``atomic_open`` can write ``path``: not a folder,
-    nor a device or pipe (which it would replace), in a folder that takes a new file.
+    nor a device or pipe (which it would replace), nor a file its owner made read-only,
+    in a folder that takes a new file.
     Checked before any work, so that a command never fails at its last write."""
     if Path(path).is_dir():
         raise InputError(f"{name}: is a folder, expected a file name")
@@ -74,10 +76,13 @@ def check_writable(name, path) -> None:
 
 def _target(name, path) -> Path:
     """The file ``atomic_open`` replaces for ``path``: through a symlink (the link stays a
-    link); InputError naming ``name`` if it exists and is not a regular file."""
+    link); InputError naming ``name`` if it exists and is not a regular file, or is one
+    this user may not write (replacing it would only need the folder's permission)."""
     target = Path(os.path.realpath(path))
     if target.exists() and not target.is_file():
         raise InputError(f"{name}: not a regular file (a device or a pipe?), not replaced")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise InputError(f"{name}: the file is read-only, not replaced")
     return target
 
 

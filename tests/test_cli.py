@@ -12,7 +12,7 @@ from helpers import assert_clean_error
 
 from nlsoft_min import cli, data
 from nlsoft_min.errors import InputError
-from nlsoft_min.files import atomic_open
+from nlsoft_min.files import atomic_open, check_writable
 
 
 def run(*args, cwd=None):
@@ -208,6 +208,22 @@ def test_outputs_where_no_file_can_be_made_are_refused_before_any_work(log_csv, 
         f.write("{}")
     assert stat.S_ISFIFO(pipe.stat().st_mode)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json", "pipe"]
+
+
+def test_a_read_only_output_is_not_replaced(tmp_path, monkeypatch):
+    """A file this user may not write was replaced (a rename needs only the folder's
+    permission) and lost its mode. Root may write any file, so os.access is made to
+    answer as for a user without write access to it."""
+    mine = tmp_path / "mine.json"
+    mine.write_text("my report")
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: (
+        mode != os.W_OK or os.fspath(p) != os.fspath(mine)) and real_access(p, mode))
+    with pytest.raises(InputError, match="mine.json: the file is read-only, not replaced"):
+        check_writable(str(mine), mine)
+    with pytest.raises(InputError, match="the file is read-only"), atomic_open(mine) as f:
+        f.write("{}")
+    assert mine.read_text() == "my report" and sorted(tmp_path.iterdir()) == [mine]
 
 
 def test_an_output_folder_that_is_a_file_is_refused(tmp_path):

@@ -242,6 +242,10 @@ def test_npz_files_broken_inside_are_one_line(tmp_path):
         z.writestr("t.npy", member.getvalue() + bytes(8))
     assert_load_fails_naming(vast, ["array 't' claims shape (1000000000000,), more data than "
                                     "the file holds"])  # before numpy allocates it
+    single = tmp_path / "single.npz"  # np.save's .npy under an .npz name: np.load hands
+    with open(single, "wb") as f:  # back an array, no archive (a sweep found a traceback)
+        np.save(f, np.zeros((5, 17)))
+    assert_load_fails_naming(single, ["a single .npy array, not a .npz archive"])
 
 
 def test_npz_not_a_zip(tmp_path):

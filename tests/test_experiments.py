@@ -74,7 +74,8 @@ def test_bench_reports_every_piece_and_mode(tmp_path):
 
 # ---------------------------------------------------------------- table, robust, disturb, demo
 def test_table_rows_and_markdown(tmp_path):
-    from nlsoft_min.cli import TABLE_BEGIN, TABLE_END, _replace_block, table_markdown
+    from nlsoft_min.cli import (TABLE_BEGIN, TABLE_END, _read_block_file, _replace_block,
+                                table_markdown)
     from nlsoft_min.experiments import PAPER_TABLE1, table
     models = {name: load_model(f"weights/{name}.json") for name in ("fc", "gru")}
     doc = table(models, runs=1, seed=2, seconds=1.5)
@@ -98,6 +99,11 @@ def test_table_rows_and_markdown(tmp_path):
     with pytest.raises(InputError, match="nomarkers.md"):
         _replace_block(str(bad), block)
     assert bad.read_text() == "# no markers\n"
+    backwards = tmp_path / "backwards.md"  # both markers, the end one first: it failed
+    backwards.write_text(f"{TABLE_END}\nx\n{TABLE_BEGIN}\n")  # at the write, after the run
+    with pytest.raises(InputError, match="backwards.md: needs one .* line and, after it"):
+        _read_block_file(str(backwards))
+    assert backwards.read_text() == f"{TABLE_END}\nx\n{TABLE_BEGIN}\n"
 
 
 def test_robustness_ratios():
