@@ -74,8 +74,13 @@ def test_bench_reports_every_piece_and_mode(tmp_path):
 
 # ---------------------------------------------------------------- table, robust, disturb, demo
 def test_table_rows_and_markdown(tmp_path):
-    from nlsoft_min.cli import (TABLE_BEGIN, TABLE_END, _read_block_file, _replace_block,
-                                table_markdown)
+    from nlsoft_min.cli import (
+        TABLE_BEGIN,
+        TABLE_END,
+        _read_block_file,
+        _replace_block,
+        table_markdown,
+    )
     from nlsoft_min.experiments import PAPER_TABLE1, table
     models = {name: load_model(f"weights/{name}.json") for name in ("fc", "gru")}
     doc = table(models, runs=1, seed=2, seconds=1.5)
