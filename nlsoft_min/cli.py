@@ -684,6 +684,9 @@ def cmd_footprint(args) -> int:
     return 0
 
 
+HIL_MIN_FRESH = 0.5  # share of samples with a fresh command below which hil fails
+
+
 def cmd_hil(args) -> int:
     from nlsoft_min import hil  # POSIX ptys (tty): imported by the commands that use them
 
@@ -707,7 +710,21 @@ def cmd_hil(args) -> int:
         _write_text(args.csv, run_csv(result))
     print(json.dumps(doc))
     _write_json(args.json, doc)
-    return 0
+    return _hil_verdict(doc)
+
+
+def _hil_verdict(doc) -> int:
+    """0 for a run the board served; 1, with one line on stderr, when it sent a fresh
+    command for under HIL_MIN_FRESH of the samples or did not acknowledge the final STOP
+    (it had stopped on its own: a fault, or weights its float32 cannot run)."""
+    fresh, steps = doc["fresh_commands"], doc["steps"]
+    if fresh >= HIL_MIN_FRESH * steps and doc["stop_acked"]:
+        return 0
+    reasons = " ".join("; ".join(doc["link"]["stop_reasons"]).split()) or "none given"
+    print(f"nlsoft-min: error: hil: the board sent a fresh command for {fresh} of {steps} samples"
+          f"{'' if doc['stop_acked'] else ' and did not acknowledge the final STOP'} "
+          f"(its stop reasons: {reasons}): not a run to trust", file=sys.stderr)
+    return 1
 
 
 def cmd_log(args) -> int:

@@ -347,7 +347,8 @@ class Session:
         return {"sent": self.link.sent, "received": d.frames, "rejected": dict(d.rejected),
                 "device_rejected": self.device_rejected,
                 "port_errors": getattr(self.port, "errors", 0),
-                "reopens": getattr(self.port, "reopens", 0), **self.counts}
+                "reopens": getattr(self.port, "reopens", 0), **self.counts,
+                "stop_reasons": list(self.stop_reasons)}
 
 
 def adc_counts(sensors, max_raw) -> list:

@@ -343,6 +343,24 @@ print(json.dumps({{"raised": raised, "lines": rec.lines,
 
 
 # ------------------------------------------------------------------------ through the pty
+def test_hil_fails_when_the_board_stops_on_its_own(tmp_path, capsys):
+    """Weights the host accepts but the board cannot run (the GRU's output bias 3e38 is
+    a float32, but the estimate it gives overflows the float32 the board packs): the
+    board stopped after its first command and hil reported the run with exit status 0
+    (a sweep found it). Now one error line and status 1, after the report is written."""
+    weights = json.loads(GRU.read_text())
+    weights["layers"][-1]["params"]["bias"][0] = 3e38
+    big, js = tmp_path / "big.json", tmp_path / "hil.json"
+    big.write_text(json.dumps(weights))
+    assert cli.main(["hil", "--simulate-device", "--seconds", "2", "--weights", str(big),
+                     "--json", str(js)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("nlsoft-min: error: hil: the board sent a fresh command for ")
+    assert "did not acknowledge the final STOP" in err[-1] and "OverflowError" in err[-1]
+    doc = json.loads(js.read_text())
+    assert doc["fresh_commands"] < cli.HIL_MIN_FRESH * doc["steps"] and not doc["stop_acked"]
+
+
 def test_hil_on_the_simulated_device_equals_in_process_control(tmp_path, capsys):
     js, csv = tmp_path / "hil.json", tmp_path / "hil.csv"
     assert cli.main(["hil", "--simulate-device", "--seconds", "8.5", "--rate", "0",
