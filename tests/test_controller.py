@@ -114,7 +114,8 @@ BAD_WEIGHTS = [  # Q or Lambda of Eq. (cost) that ControllerConfig refuses, with
 
 BAD_COUNTS = [  # horizons, iterations, barrier strength and stencil step that are refused
     {"N": "abc"}, {"N": 2.5}, {"N": True}, {"N": None}, {"Nc": "1"}, {"iterations": 1.5},
-    {"N1": float("inf")}, {"iterations": 0}, {"s": None}, {"s": -1.0}, {"s": float("nan")},
+    {"N1": float("inf")}, {"iterations": 0}, {"iterations": 101}, {"iterations": 10**9},
+    {"s": None}, {"s": -1.0}, {"s": float("nan")},
     {"eps": "1e-3"}, {"eps": 0.0}, {"eps": float("inf")}, {"s": 1e13},
 ]
 

@@ -50,6 +50,10 @@ MAX_WEIGHT = 1e12
 POLE_MARGIN = 1e-3
 # A start pose may lie this far beyond a limit [rad]: float32 rounds one by up to ~1e-7.
 START_TOLERANCE_RAD = 1e-6
+# Most Newton iterations per control step: 100 steps of the shipped GRU (0.73 ms each on
+# a PC, N = 12, results.md) take 73 ms, nine control periods at 120 Hz, already no
+# real-time loop; a golden file asking 1e9 hung `golden verify` (a sweep found it).
+MAX_ITERATIONS = 100
 
 
 class ControllerConfig:
@@ -109,8 +113,8 @@ class ControllerConfig:
             raise InputError(f"need 1 <= Nc <= N, got Nc={self.Nc} N={self.N}")
         if self.mode not in MODES:
             raise InputError(f"derivative mode {self.mode!r}: choose one of {', '.join(MODES)}")
-        if self.iterations < 1:
-            raise InputError(f"iterations = {self.iterations}: need at least 1")
+        if not 1 <= self.iterations <= MAX_ITERATIONS:
+            raise InputError(f"iterations = {self.iterations}: need 1 to {MAX_ITERATIONS}")
         self.u_min_rad = _checked_numbers("u_min_rad", self.u_min_rad, M_INPUTS)
         self.u_max_rad = _checked_numbers("u_max_rad", self.u_max_rad, M_INPUTS)
         lo, hi = self.u_min_rad, self.u_max_rad
