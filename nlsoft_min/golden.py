@@ -199,7 +199,11 @@ def read(path, max_horizon: int | None = None) -> dict:
             raise InputError(f"{path}: '{key}' holds a value beyond float32's range "
                              f"(+/-3.4e38) in row {_first_row(np.abs(rows) > FLOAT32_MAX)}")
     if doc.get("steps", T) != T:
-        raise InputError(f"{path}: {T} recorded steps, but 'steps' says {doc['steps']}")
+        raise InputError(f"{path}: {T} recorded steps, but 'steps' says {doc['steps']!r}")
+    try:  # the start pose and position, checked as a replay will use them
+        controller(doc)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
     return doc
 
 

@@ -215,6 +215,12 @@ def _broken(doc, case):
         doc["weights"]["carry_state"] = True
     elif case == "horizon beyond memory":
         doc["config"]["N"] = doc["config"]["N2"] = 10**6  # its (N n, N n) Q: 65 TiB
+    elif case == "start beyond the limits":
+        doc["u0_rad"] = [100.0, 100.0]
+    elif case == "steps as text":
+        doc["steps"] = str(doc["steps"])
+    elif case == "endless iterations":
+        doc["config"]["iterations"] = 10**9
     return doc
 
 
@@ -237,6 +243,9 @@ def _broken(doc, case):
                        "row 1"),  # once 8 lines of numpy warnings, not naming the file
     ("carry_state weights", "b.json: weights: a carry_state model"),  # once without the file
     ("horizon beyond memory", "b.json: config: N = 1000000: at most 1000"),  # a traceback once
+    ("start beyond the limits", "b.json: reset: u0_rad [100.0, 100.0]"),  # once without the file
+    ("steps as text", "371 recorded steps, but 'steps' says '371'"),  # once '371' looked as 371
+    ("endless iterations", "b.json: config: iterations = 1000000000: need 1 to 100"),  # hung once
 ])
 def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):
     path = tmp_path / "b.json"
