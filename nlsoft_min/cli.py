@@ -107,6 +107,18 @@ def _positive(name, value):
 MAX_REPEATS = 1000
 
 
+# Most closed-loop runs a command makes per path: each is a run of the path on the twin
+# (the Eight: 20 s of twin time, about 1 s here); 1e8 runs never ended.
+MAX_RUNS = 1000
+
+
+def _runs(value):
+    _positive("--runs", value)
+    if value > MAX_RUNS:
+        raise InputError(f"--runs {value}: at most {MAX_RUNS} (each is a closed-loop run "
+                         "of the path on the twin)")
+
+
 def _repeats(value):
     _positive("--repeats", value)
     if value > MAX_REPEATS:
@@ -360,7 +372,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_track(args) -> int:
-    _positive("--runs", args.runs)
+    _runs(args.runs)
     _scored_seconds(args.seconds)
     model = _controller_weights(args.weights)
     params = plant_params(args.plant)
@@ -486,7 +498,7 @@ def _replace_block(path: str, block: str) -> None:
 
 
 def cmd_table(args) -> int:
-    _positive("--runs", args.runs)
+    _runs(args.runs)
     _scored_seconds(args.seconds)
     if args.markdown:
         _read_block_file(args.markdown)  # before the long run, not after it
@@ -502,7 +514,7 @@ def cmd_table(args) -> int:
 
 
 def cmd_robust(args) -> int:
-    _positive("--runs", args.runs)
+    _runs(args.runs)
     _scored_seconds(args.seconds)
     model = _controller_weights(args.weights)
     doc = experiments.robustness(model, args.path, args.runs, args.seed, _config(args),
@@ -517,11 +529,14 @@ def cmd_robust(args) -> int:
 
 
 def cmd_disturb(args) -> int:
+    if args.plot:  # before the run: a bad name, or no matplotlib, fails in one line first
+        from nlsoft_min import figures
+        _check_out("--plot", args.plot, (".png",))
+        figures.pyplot()
     model = _controller_weights(args.weights)
     config = _config(args, experiments.DISTURB_Q, experiments.DISTURB_LAM)
     doc = experiments.disturb(model, args.seed, config, args.load_g, path=args.path)
     if args.plot:
-        from nlsoft_min import figures
         figures.disturbance(doc, args.plot)
     del doc["runs"]  # the trajectories stay out of the JSON
     d, e = doc["y2_deviation_mm"], doc["y2_deviation_em_mm"]

@@ -134,6 +134,9 @@ def test_bad_values_and_arguments(tmp_path):
     for args in (("collect", "--out", tmp_path / "a.csv"), ("evaluate", "--weights", "fc"),
                  ("train-all", "--out-dir", tmp_path)):  # 1e9 once grew memory for good
         assert_clean_error(run(*args, "--repeats", 10**9), f"--repeats {10**9}: at most 1000")
+    for command in ("track", "table", "robust"):  # 1e8 runs never ended
+        assert_clean_error(run(command, "--runs", 1001), "--runs 1001: at most 1000")
+    assert_clean_error(run("disturb", "--plot", tmp_path / "x.txt"), "x.txt", ".png")
     assert_clean_error(run("collect", "--out", tmp_path / "a.txt"), "a.txt")
     assert_clean_error(run("collect", "--repeats", "many", "--out", tmp_path / "a.csv"),
                        "many")
