@@ -58,13 +58,17 @@ from threadpoolctl import threadpool_limits
 
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import horizon_derivatives
+from nlsoft_min.errors import InputError
+from nlsoft_min.files import atomic_open, check_writable
 from nlsoft_min.model import M_INPUTS, N_OUTPUTS, load_model
 from nlsoft_min.predictor import predict_horizon
+from nlsoft_min.trajectories import RAMP_S
 
 FLOOR_TOL = 1e-10  # max relative difference of each checked figure to nlsoft-min's
 GOAL_SPEEDUP = peers.GOAL_SPEEDUP
 H_CS = 1e-30  # the complex step: f(x + i H_CS d) = f(x) + i H_CS f'(x) d, to rounding
 WARMUP_STATES = 20  # states solved by the floor and by IPOPT before any timing
+MAX_PATH_S = 600.0  # longest Eight timed [s]: 72,000 states, minutes per model
 
 
 RELU, TANH = (np.maximum, (0.0,)), (np.tanh, ())  # (ufunc, its other arguments)
@@ -419,6 +423,20 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=None,
                     help="length of the Eight [s]; default the path's own (20 s)")
     args = ap.parse_args()
+    try:
+        run(args)
+    except InputError as e:
+        raise SystemExit(f"numpy_floor.py: {e}") from None
+
+
+def run(args) -> None:
+    """The measurement of the module docstring, for ``args.models``."""
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed}: must be 0 or more")
+    if args.seconds is not None and not RAMP_S < args.seconds <= MAX_PATH_S:
+        raise InputError(f"--seconds {args.seconds}: from the {RAMP_S:g} s ramp to "
+                         f"{MAX_PATH_S:g} s")
+    check_writable(f"--json {args.json}", args.json)  # before the work, not after it
     t0 = time.perf_counter()
     results = {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                "environment": peers.environment(), "config": vars(ControllerConfig()).copy(),
@@ -428,7 +446,8 @@ def main() -> None:
             results["models"][name] = benchmark_model(name, args.seed, args.seconds,
                                                       lambda msg: print(msg, flush=True))
     results["wall_s"] = time.perf_counter() - t0
-    Path(args.json).write_text(json.dumps(results, indent=1, default=float) + "\n")
+    with atomic_open(args.json) as f:
+        f.write(json.dumps(results, indent=1, default=float) + "\n")
     print(f"{results['wall_s']:.0f} s in all")
 
 

@@ -64,9 +64,11 @@ import numpy as np
 from estimate_error import rms_mm
 
 from nlsoft_min import data, load_model
+from nlsoft_min.cli import MAX_REPEATS
 from nlsoft_min.errors import InputError
 from nlsoft_min.excitation import STAGE1_SWEEP_S, STAGE2_S, STAGE3_S
 from nlsoft_min.experiments import PATHS, plant_params, run_path
+from nlsoft_min.files import atomic_open, check_writable
 from nlsoft_min.plant import DT_S
 from nlsoft_min.train import free_run
 from nlsoft_min.trajectories import RAMP_S
@@ -77,6 +79,8 @@ COMMAND_LAGS = (0, 1, 2, 4, 8, 16, 32, 64, 128)  # samples back; 128 = 1.07 s at
 SENSOR_LAGS = (0,)  # samples back of the sensors fed to the reader (--sensor-lags)
 COMMAND_EMA_S = ()  # time constants [s] of the commands' running means (--command-ema-s)
 RIDGE = 1e-2  # ridge weight on the standardised features
+MAX_FEATURES = 5000  # normal equations (D + 30, D + 30) by default, float64: 200 MB at 5000
+MAX_LOG_S = 3600.0  # longest time into an episode, or time constant, taken [s]: an hour
 TRAIN_SEED, TEST_SEED = 11, 12  # the collect() seeds, neither is a shipped data set's
 STAGE3_START = int(round((2 * STAGE1_SWEEP_S + STAGE2_S) / DT_S))  # sample in a repeat
 STAGE3_STOP = STAGE3_START + int(round(STAGE3_S / DT_S))
@@ -260,8 +264,20 @@ def run(args) -> None:
         raise InputError("--closed-loop runs on the twin: not with --data")
     if not 0.0 < args.test_share < 1.0:
         raise InputError(f"--test-share {args.test_share}: must lie between 0 and 1")
-    if min(args.features) < 0:
-        raise InputError(f"--features {min(args.features)}: a number of features is 0 or more")
+    bad = [D for D in args.features if not 0 <= D <= MAX_FEATURES]
+    if bad:
+        raise InputError(f"--features {bad[0]}: a number of features from 0 to {MAX_FEATURES} "
+                         "(the normal equations grow as its square)")
+    for option, repeats in (("--train-repeats", args.train_repeats),
+                            ("--test-repeats", args.test_repeats)):
+        if not 1 <= repeats <= MAX_REPEATS:
+            raise InputError(f"{option} {repeats}: from 1 to {MAX_REPEATS} (each is 60 s of "
+                             "the twin)")
+    for option, seconds in (("--score-from-s", args.score_from_s),
+                            ("--score-to-s", args.score_to_s)):
+        if seconds is not None and not 0.0 <= seconds <= MAX_LOG_S:
+            raise InputError(f"{option} {seconds}: a time into the episode, from 0 to "
+                             f"{MAX_LOG_S:g} s")
     bad = [lag for lag in args.sensor_lags if not 0 <= lag <= max(COMMAND_LAGS)]
     if bad:
         raise InputError(f"--sensor-lags {bad[0]}: a sensor lag lies between 0 and "
@@ -269,9 +285,12 @@ def run(args) -> None:
     if len(set(args.sensor_lags)) < len(args.sensor_lags):
         raise InputError(f"--sensor-lags {' '.join(map(str, args.sensor_lags))}: "
                          "name each lag once")
-    bad = [tau for tau in args.command_ema_s if not tau > 0.0]
+    bad = [tau for tau in args.command_ema_s if not 0.0 < tau <= MAX_LOG_S]
     if bad:
-        raise InputError(f"--command-ema-s {bad[0]}: a time constant is > 0 s")
+        raise InputError(f"--command-ema-s {bad[0]}: a time constant > 0 and at most "
+                         f"{MAX_LOG_S:g} s")
+    if args.json:
+        check_writable(f"--json {args.json}", args.json)  # before the work, not after it
     if args.variants is not None:
         if args.data is not None:
             raise InputError("--variants chooses the twin's sensors: not with --data")
@@ -335,7 +354,8 @@ def run(args) -> None:
                         "test_samples_of_each_repeat": list(SCORED),
                         "train_repeats": args.train_repeats,
                         "test_repeats": args.test_repeats})
-        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+        with atomic_open(args.json) as f:
+            f.write(json.dumps(doc, indent=2) + "\n")
 
 
 if __name__ == "__main__":
