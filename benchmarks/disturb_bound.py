@@ -26,13 +26,13 @@ with the tracking weights would settle; Q = (0, 0, 1) one that only cared about 
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 from pathlib import Path
 
 import numpy as np
 
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.experiments import (
     DISTURB_PATH,
     DISTURB_S,
@@ -96,7 +96,7 @@ def bound(seed: int = 0, load_g: float = LOAD_G) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()

@@ -21,7 +21,6 @@ commands and why, without running them; ``--only SUBSTRING`` runs those containi
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import shlex
@@ -33,6 +32,7 @@ import time
 from pathlib import Path
 
 from nlsoft_min import data
+from nlsoft_min.cli import OneLineParser
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md",
@@ -217,7 +217,7 @@ def run(command, cwd, timeout=None):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--list", action="store_true", help="print the long commands; run none")
     parser.add_argument("--only", default="", metavar="SUBSTRING",
                         help="run only the long commands containing SUBSTRING")

@@ -22,13 +22,13 @@ so |y - r| may come out below |y_hat - y|. Per closed-loop run of ``nlsoft-min t
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
 from nlsoft_min import load_model
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.experiments import RAMP_S, run_path
 from nlsoft_min.plant import DT_S
 
@@ -70,7 +70,7 @@ def decompose(model, path: str, seed: int, config=None, params=None) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", default=str(ROOT / "weights" / "gru.json"))
     ap.add_argument("--path", default="eight")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])

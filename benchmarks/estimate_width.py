@@ -24,7 +24,6 @@ noise that holds the estimate back?).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ from estimate_error import decompose
 from scaling import wide_model
 
 from nlsoft_min import data, load_model
-from nlsoft_min.cli import SHIPPED_DATA, SHIPPED_SEEDS
+from nlsoft_min.cli import SHIPPED_DATA, SHIPPED_SEEDS, OneLineParser
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.experiments import PATHS, plant_params
 from nlsoft_min.train import TrainConfig, fit
@@ -42,7 +41,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     ap.add_argument("--units", type=int, nargs="+", default=[5, 16, 32])
     ap.add_argument("--Lam", type=float, nargs="+", default=[300.0, 1000.0],
                     help="input-rate weight, the same for both servos [1/rad^2]")

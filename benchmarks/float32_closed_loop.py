@@ -13,12 +13,12 @@ tracking errors side by side: path PATH, plant seed SEED, the shipped weights.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.derivatives import MODES
 from nlsoft_min.experiments import rmse_mm, run_path
@@ -42,7 +42,7 @@ def compare(name: str, mode: str) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args()
     rows = []

@@ -24,11 +24,11 @@ episode and the first step at which |du| passed 1e-3 rad.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 from nlsoft_min import golden
+from nlsoft_min.cli import OneLineParser
 
 GROUPS = {"none": (), "estimates": ("y_past", "y_hat"),
           "commands": ("u_past", "u_last", "U"), "warm start": ("U",)}
@@ -44,7 +44,7 @@ def split(doc, synced) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", nargs="+", default=["fc_backprop", "fc_stencil-shared"])
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args()

@@ -20,13 +20,13 @@ controller moves slowly and the estimate it steers is mostly what the sensors sa
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 from pathlib import Path
 
 import numpy as np
 
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import horizon_derivatives
 from nlsoft_min.experiments import settle
@@ -79,7 +79,7 @@ def measure(name: str, seed: int = 0) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args()
     rows = [measure(name) for name in ("fc", "gru", "lstm")]

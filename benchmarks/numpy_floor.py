@@ -47,7 +47,6 @@ slow on FC).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -56,6 +55,7 @@ import numpy as np
 import peers
 from threadpoolctl import threadpool_limits
 
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import horizon_derivatives
 from nlsoft_min.errors import InputError
@@ -415,7 +415,7 @@ def benchmark_model(name: str, seed: int, seconds: float | None, log) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True, help="write the results here")
     ap.add_argument("--models", nargs="+", default=list(peers.MODELS),
                     choices=("fc", "gru", "lstm"))

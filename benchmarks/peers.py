@@ -39,7 +39,6 @@ that nlsoft-min/chain visited, from the same warm starts, so their J compare dir
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -55,6 +54,7 @@ from rollout_graph import CasadiOps, RolloutGraph, TorchOps
 from scipy.optimize import Bounds, minimize
 from threadpoolctl import threadpool_limits
 
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES, horizon_derivatives
 from nlsoft_min.experiments import rmse_mm, settle
@@ -481,7 +481,7 @@ def markdown(results: dict) -> str:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="write the results here")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=ARCHITECTURES)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="twin seeds")

@@ -5,18 +5,18 @@ wall-clock seconds and samples per second; tests/test_plant.py checks a 10x smal
 The command is a slow sine per plant around the start pose so the servos and mesh move.
 """
 
-import argparse
 import time
 
 import numpy as np
 
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.plant import DT_S, SoftActuator
 
 TARGET_S = 120.0  # 1 M samples must take less than 2 min
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=100, help="plants stepped in parallel")
     parser.add_argument("--steps", type=int, default=10_000, help="samples per plant")
     args = parser.parse_args()

@@ -22,7 +22,6 @@ a line (ms per unit).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES, horizon_derivatives
 from nlsoft_min.layers import make_layer
@@ -170,7 +170,7 @@ def plot(results: dict, path: str) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="write the results here")
     parser.add_argument("--plot", required=True, help="write the figure here (PNG)")
     parser.add_argument("--steps", type=int, default=STEPS, help="timed steps per point")

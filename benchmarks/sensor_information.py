@@ -54,7 +54,6 @@ alone (``--score-from-s 41.07 --score-to-s 59``), whose commands training has no
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -64,7 +63,7 @@ import numpy as np
 from estimate_error import rms_mm
 
 from nlsoft_min import data, load_model
-from nlsoft_min.cli import MAX_REPEATS
+from nlsoft_min.cli import MAX_REPEATS, OneLineParser
 from nlsoft_min.errors import InputError
 from nlsoft_min.excitation import STAGE1_SWEEP_S, STAGE2_S, STAGE3_S
 from nlsoft_min.experiments import PATHS, plant_params, run_path
@@ -219,7 +218,7 @@ def twin_cases(args):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-repeats", type=int, default=40)
     ap.add_argument("--test-repeats", type=int, default=8)
     ap.add_argument("--features", type=int, nargs="+", default=[0, 50, 200, 1000],

@@ -26,7 +26,6 @@ settings otherwise, and reports the RMSE [mm] (13 min here, with another job bes
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from nlsoft_min import golden
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.controller import ControllerConfig
 from nlsoft_min.derivatives import backprop_jacobians, horizon_derivatives
 from nlsoft_min.experiments import rmse_mm, run_path
@@ -131,7 +131,7 @@ def tracking(name: str, log) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", required=True, help="write the results here")
     parser.add_argument("--track", action="store_true", help="also the closed-loop RMSE")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)

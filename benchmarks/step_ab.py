@@ -19,7 +19,6 @@ weights/, the twin's start from this tree's plant) are the same for both.
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import importlib.util
 import json
@@ -33,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 import nlsoft_min
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.experiments import median_ms
 from nlsoft_min.plant import PlantParams, SoftActuator
 
@@ -168,7 +168,7 @@ def _cells(out, rev, other, models, modes, blocks, block_steps, start, log) -> N
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rev", required=True, help="git revision to compare with")
     parser.add_argument("--blocks", type=int, default=40, help="blocks per tree, even")
     parser.add_argument("--block-steps", type=int, default=300)

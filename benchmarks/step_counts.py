@@ -10,7 +10,6 @@ which is what makes them a measure of a change where the host's timings wander.
 (``nlsoft-min footprint`` counts the port on the golden episodes, N = 12.)
 """
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nlsoft_min import footprint
+from nlsoft_min.cli import OneLineParser
 from nlsoft_min.controller import Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES
 from nlsoft_min.model import load_model
@@ -44,7 +44,7 @@ def count_step(name: str, mode: str, N: int) -> dict:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("--horizon", type=int, default=3, help="N (bench times N = 3)")
     parser.add_argument("--json", help="write every count here")
     args = parser.parse_args()

@@ -58,8 +58,11 @@ DEMO_RUN = {"weights": "gru", "path": "eight", "seconds": 20.0}  # `nlsoft-min d
 TABLE_BEGIN, TABLE_END = "<!-- table1:begin -->", "<!-- table1:end -->"  # docs/results.md
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2, no usage dump
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one error line (exit 2, no usage dump); the benchmarks' scripts
+    use it too."""
+
+    def error(self, message):
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         sys.exit(2)
 
@@ -753,8 +756,8 @@ def cmd_log(args) -> int:
 
 # ------------------------------------------------------------------------ parser
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="nlsoft-min", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineParser(prog="nlsoft-min", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
 
     p = sub.add_parser("collect", help="run the three-stage excitation on the twin and log it")
     p.add_argument("--repeats", type=int, default=SHIPPED_DATA["repeats"])
