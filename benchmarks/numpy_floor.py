@@ -30,24 +30,32 @@ solve of the same states from the same warm starts, in one run:
               the least a step needs to know that J did not increase (the issue asks
               for it)
 
-It is a floor, not a controller: it leaves out the barrier, the damping, the projection,
-the line search's other candidates, the estimate update and every check of the inputs.
-``check_floor`` first shows on every state that its Y_hat, dY_hat/dU, Newton step and J
-terms are nlsoft-min's, to FLOOR_TOL, at the warm start and at a U away from it (where
-the rate terms count). Each state is timed once per piece (medians over
-the states, [ms]); the floor's pieces in one pass, IPOPT's solve in another (it evicts
-the floor's caches). IPOPT is timed as ``peers.IpoptSolver.solve`` alone, without the
-controller around it: a whole step adds the same controller around both, which brings
-the ratio nearer 1. So ``ipopt_over_floor`` estimates what a NumPy step could gain at
-most over IPOPT on this problem. It is an estimate, not a proof: a cleverer
-kernel may need fewer calls than this one (a first version, with derivative rows
-carried by hand and a check that ran the derivative code on empty rows, was twice as
-slow on FC).
+The floor (those three) leaves out the barrier, the damping, the projection, the line
+search's other candidates, the estimate update and every check of the inputs. The
+complete step (``Floor.complete_step``) puts them back, as the issue asks of every step,
+in as few calls as we managed: the sensors and references checked, the barrier in J, g
+and H, the Newton step and its damped variants (solver.ALPHAS, TRUST_DAMPING) projected
+onto the command box and costed in one batch, J never raised, the estimate and the
+queues advanced; it is not nlsoft-min's step (no tie rule, no blend).
+
+``check_floor`` first shows on every state that the floor's Y_hat, dY_hat/dU, Newton
+step and J terms, and the complete step's J and next estimate, are nlsoft-min's, to
+FLOOR_TOL, at the warm start and at a U away from it (where the rate terms count). Each
+state is timed once per piece (medians over the states, [ms]); the floor's pieces in one
+pass, IPOPT's solve in another (it evicts the floor's caches). IPOPT is timed as
+``peers.IpoptSolver.solve`` alone, without the controller around it: a whole step adds
+the same controller around both, which brings the ratio nearer 1. So
+``ipopt_over_floor`` and ``ipopt_over_complete_step`` estimate what a NumPy step could
+gain at most over IPOPT on this problem. They are estimates, not proofs: a cleverer
+kernel may need fewer calls than this one (a first version, with derivative rows carried
+by hand and a check that ran the derivative code on empty rows, was 2.4 times as slow
+on FC).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -62,6 +70,7 @@ from nlsoft_min.errors import InputError
 from nlsoft_min.files import atomic_open, check_writable
 from nlsoft_min.model import M_INPUTS, N_OUTPUTS, load_model
 from nlsoft_min.predictor import predict_horizon
+from nlsoft_min.solver import ALPHAS, TRUST_DAMPING
 from nlsoft_min.trajectories import RAMP_S
 
 FLOOR_TOL = 1e-10  # max relative difference of each checked figure to nlsoft-min's
@@ -71,7 +80,7 @@ WARMUP_STATES = 20  # states solved by the floor and by IPOPT before any timing
 MAX_PATH_S = 600.0  # longest Eight timed [s]: 72,000 states, minutes per model
 
 
-RELU, TANH = (np.maximum, (0.0,)), (np.tanh, ())  # (ufunc, its other arguments)
+RELU, TANH = (np.maximum, 0.0), (np.tanh, None)  # (ufunc, its second input or None)
 ACTIVATIONS = {"relu": RELU, "tanh": TANH, "linear": None}  # the layers' the floor runs
 # What a column that must stay 1 through its layer's activation holds before it: relu
 # and linear keep 1, and tanh(40) is 1.0 exactly in float64, so the activation can run
@@ -190,20 +199,25 @@ class FoldedModel:
         W0, g, cell, a, later = program
         dot, tanh, mul, add = np.dot, np.tanh, np.multiply, np.add
         (W_last, y_last, last), mid = later[-1], later[:-1]
-        act_last, args_last = last or (None, ())
+        act_last, arg_last = last or (None, None)
         H = a.shape[1] - 1
 
-        def rest(x, out):
+        def rest(x, out):  # (no *args in the calls: unpacking cost 0.2 us a call)
             """The dense layers after the first, from its output x."""
-            for W_k, y, (act, args) in mid:
+            for W_k, y, (act, arg) in mid:
                 dot(x, W_k, out=y)
-                act(y, *args, out=y)
+                if arg is None:
+                    act(y, out=y)
+                else:
+                    act(y, arg, out=y)
                 x = y
             dot(x, W_last, out=y_last)
             if act_last is None:
                 out[...] = y_last
+            elif arg_last is None:
+                act_last(y_last, out=out)
             else:
-                act_last(y_last, *args_last, out=out)
+                act_last(y_last, arg_last, out=out)
 
         if self.kind == "gru":  # (G1)-(G4) with h = 0, times 2
             t, n = cell
@@ -230,20 +244,24 @@ class FoldedModel:
                 add(t_o, 1.0, out=h)
                 mul(h, c, out=h)
                 rest(a, out)
-        elif mid or act_last is None or self.first_activation is None:
-            act0, args0 = self.first_activation or (None, ())
+        elif not mid and self.first_activation is RELU and last is TANH:  # FC, written out
+            maximum = np.maximum
             for w, out in windows:
                 dot(w, W0, out=g)
-                if act0 is not None:
-                    act0(g, *args0, out=g)
-                rest(a, out)
-        else:  # FC's shape, Dense(act) -> Dense(act): written out, the fastest
-            act0, args0 = self.first_activation
-            for w, out in windows:
-                dot(w, W0, out=g)
-                act0(g, *args0, out=g)
+                maximum(g, 0.0, out=g)
                 dot(g, W_last, out=y_last)
-                act_last(y_last, *args_last, out=out)
+                tanh(y_last, out=out)
+        else:  # any other dense first layer
+            act0, arg0 = self.first_activation or (None, None)
+            for w, out in windows:
+                dot(w, W0, out=g)
+                if act0 is None:
+                    pass
+                elif arg0 is None:
+                    act0(g, out=g)
+                else:
+                    act0(g, arg0, out=g)
+                rest(a, out)
 
 
 class Floor:
@@ -277,6 +295,17 @@ class Floor:
             B[:, :, -1] = 1.0
         self.windows_dual, self.windows_value = self.views(self.B_dual), self.views(self.B_value)
         self.program_dual, self.program_value = self.h.program(m, complex), self.h.program(1, float)
+        # complete_step: the controller's command box, barrier, sensor range and the line
+        # search's batch of candidates (solver.newton_iteration: ALPHAS, TRUST_DAMPING)
+        self.box = list(zip(ctl.lo.tolist(), ctl.hi.tolist()))  # [(lo_i, hi_i)] [rad]
+        self.poles = list(zip(ctl.terms.lo.tolist(), ctl.terms.hi.tolist()))
+        self.s, self.barrier_zero = ctl.terms.s, float(np.sum(ctl.terms.barrier_zero))
+        self.sensor_range = ctl.config.sensor_range
+        B = len(ALPHAS) + len(TRUST_DAMPING)
+        self.B_batch = np.zeros((B, N + K, P))  # (B, N + K, P) the candidates'
+        self.B_batch[:, :, -1] = 1.0
+        self.windows_batch, self.program_batch = self.views(self.B_batch), self.h.program(B, float)
+        self.u_past, self.y_past = np.zeros((model.n_d - 1, m)), np.zeros((model.d_d, N_OUTPUTS))
 
     def views(self, B):
         """[(window of call j, its output's slot)] of the buffer B, j = 0 .. N-1."""
@@ -337,6 +366,78 @@ class Floor:
         U = self.newton(U0, state)
         return U, self.check(U, state)
 
+    def barrier(self, U):
+        """The barrier of Eq. (cost) at U (m,) (Python floats), with half its gradient
+        and half its second derivative (diagonal)."""
+        J, g, h = -self.barrier_zero, [], []
+        for u, (lo, hi) in zip(U, self.poles):
+            lower, upper = u - lo, hi - u
+            J += self.s / lower + self.s / upper
+            g.append(0.5 * self.s * (1.0 / (upper * upper) - 1.0 / (lower * lower)))
+            h.append(self.s * (1.0 / lower ** 3 + 1.0 / upper ** 3))
+        return J, g, h
+
+    def complete_step(self, U0, state):
+        """The floor with what the issue asks of every step besides: the sensors and the
+        references checked (held command on a fault), the barrier in J, g and H, damping
+        and projection onto the command box, J of the line search's candidates in one
+        batch (never higher than at U0), and the estimate and queues advanced. Returns
+        (U, J, y_hat_{k+1}) or None for a fault. A floor, not nlsoft-min's step: no tie
+        rule or blend, and its U need not be nlsoft-min's."""
+        l, ref = state.l, state.ref
+        lo_s, hi_s = self.sensor_range
+        if not (lo_s <= l.min() and l.max() <= hi_s and math.isfinite(ref.sum())):
+            return None  # NaN fails both comparisons
+        o, D = self.rollout(U0, state)
+        qD = D * self.q
+        ref_o = (ref - self.y_offset) / self.y_scale  # (N*n,)
+        e = o - ref_o
+        u0 = U0.tolist()
+        du = [u0[i] - float(state.u_prev[i]) for i in range(M_INPUTS)]
+        Jb, gb, hb = self.barrier(u0)
+        J0 = float(np.dot(e * self.q, e)) + Jb + sum(lam * d * d for lam, d in
+                                                     zip(self.lam.tolist(), du))
+        g = (np.dot(qD, e) + self.lam * np.array(du)).tolist()  # half the gradient
+        H = np.dot(qD, D.T).tolist()  # half the Hessian (C, C)
+        for i in range(M_INPUTS):
+            g[i] += gb[i]
+            H[i][i] += self.lam[i] + hb[i]
+        scale = max(abs(H[0][0]) + abs(H[0][1]), abs(H[1][0]) + abs(H[1][1]))  # gershgorin
+        steps = []
+        for mu in (0.0,) + TRUST_DAMPING:
+            a, b, c, d = H[0][0] + mu * scale, H[0][1], H[1][0], H[1][1] + mu * scale
+            det = a * d - b * c
+            if not (a > 0.0 and det > 0.0):  # not positive definite: no step of this mu
+                continue
+            step = [-(d * g[0] - b * g[1]) / det, -(a * g[1] - c * g[0]) / det]
+            steps += [[alpha * x for x in step] for alpha in ALPHAS] if mu == 0.0 else [step]
+        candidates = [[min(max(u0[i] + x[i], self.box[i][0]), self.box[i][1])
+                       for i in range(M_INPUTS)] for x in steps]
+        if not candidates:
+            return U0, J0, self.y_offset[:N_OUTPUTS] + self.model.y_scale * o[:N_OUTPUTS]
+        Uc = np.array(candidates)  # (B', m)
+        m, n, N, rows = M_INPUTS, N_OUTPUTS, self.N, len(candidates)
+        self.fill(self.B_batch[:rows], Uc[:, None, :], state)
+        self.h.rollout([(w[:rows], out[:rows]) for w, out in self.windows_batch]
+                       if rows < len(self.B_batch) else self.windows_batch, self.program_batch)
+        O = self.B_batch[:rows, N - 1::-1, m:m + n].reshape(rows, N * n)  # (B', N*n)
+        E = O - ref_o
+        dU = Uc - state.u_prev
+        costs = (np.dot(E * E, self.q) + np.dot(dU * dU, self.lam)).tolist()
+        best, J = -1, J0
+        for i, U in enumerate(candidates):
+            J_i = costs[i] + self.barrier(U)[0]
+            if J_i < J:
+                best, J = i, J_i
+        U = Uc[best] if best >= 0 else U0
+        o_next = O[best, :n] if best >= 0 else self.values(U0, state)[:n]
+        y_next = self.model.y_offset + self.model.y_scale * o_next  # (n,) y_hat_{k+1} [mm]
+        self.u_past[1:] = state.u_past[:-1]  # the queues, as the controller's advance
+        self.u_past[0] = U
+        self.y_past[1:] = state.y_past[:-1]
+        self.y_past[0] = y_next
+        return U, J, y_next
+
 
 def check_floor(floor: Floor, problem, states, starts) -> dict:
     """Max relative difference of the floor's Y_hat, dY_hat/dU, Newton step dU and J
@@ -345,7 +446,8 @@ def check_floor(floor: Floor, problem, states, starts) -> dict:
     states, at each warm start U0 and at U0 + CHECK_DU_RAD (the warm start equals the
     last command, so only there do the rate terms count); ValueError above FLOOR_TOL."""
     c, t = problem.config, problem.terms
-    worst = {"y_hat": 0.0, "dy_hat_du": 0.0, "newton_dU": 0.0, "J_output_rate": 0.0}
+    worst = {"y_hat": 0.0, "dy_hat_du": 0.0, "newton_dU": 0.0, "J_output_rate": 0.0,
+             "complete_J": 0.0, "complete_y_next": 0.0, "complete_J_rise": 0.0}
     for state, U0 in zip(states, starts):
         for U in (U0, U0 + np.array(peers.CHECK_DU_RAD)):
             Y_ref, X = predict_horizon(problem.model, U[None, :], state.u_past,
@@ -361,6 +463,15 @@ def check_floor(floor: Floor, problem, states, starts) -> dict:
                        ("dy_hat_du", floor.y_scale * D, D_ref.T),
                        ("newton_dU", floor.newton(U, state) - U, -np.linalg.solve(H, g)),
                        ("J_output_rate", floor.check(U, state), J_ref))
+            done = floor.complete_step(U, state)  # None: a fault, none in these loops
+            U_new, J_new, y_next = done if done is not None else (U, np.nan, np.nan)
+            Y_new, _ = predict_horizon(problem.model, U_new[None, :], state.u_past,
+                                       state.y_past, state.l, c.N, c.Nc)
+            J_start = problem.cost(U, state)
+            figures += (("complete_J", J_new, problem.cost(U_new, state)),
+                        ("complete_y_next", y_next, Y_new[0, :N_OUTPUTS]))
+            worst["complete_J_rise"] = max(worst["complete_J_rise"],
+                                           (J_new - J_start) / abs(J_start))
             for key, mine, ref in figures:
                 worst[key] = max(worst[key],
                                  float(np.max(np.abs(mine - ref)) / np.max(np.abs(ref))))
@@ -392,26 +503,30 @@ def benchmark_model(name: str, seed: int, seconds: float | None, log) -> dict:
     for state, U0 in zip(states[:WARMUP_STATES], starts[:WARMUP_STATES]):  # warm-up
         floor.step(U0, state)
         ipopt.solve(U0, state)
-    ms = {key: [] for key in ("rollout", "rollout_newton", "floor_step", "ipopt_solve")}
+    ms = {key: [] for key in ("rollout", "rollout_newton", "floor_step", "complete_step",
+                              "ipopt_solve")}
     for state, U0 in zip(states, starts):  # the floor's pieces, one after another, warm
         ms["rollout"].append(timed(floor.rollout, U0, state))
         ms["rollout_newton"].append(timed(floor.newton, U0, state))
         ms["floor_step"].append(timed(floor.step, U0, state))
+        ms["complete_step"].append(timed(floor.complete_step, U0, state))
     for state, U0 in zip(states, starts):  # then IPOPT, apart: it evicts the floor's caches
         ms["ipopt_solve"].append(timed(ipopt.solve, U0, state))
     median = {key: float(np.median(v)) for key, v in ms.items()}
     median["nlsoft_min_chain_step"] = float(np.median(run["step_ms"]))
     best = median["ipopt_solve"] / median["floor_step"]
+    complete = median["ipopt_solve"] / median["complete_step"]
     log(f"{name}: {len(states)} states; floor step {median['floor_step']:.4f} ms (rollout "
-        f"{median['rollout']:.4f}, with Newton {median['rollout_newton']:.4f}), IPOPT's "
-        f"solve {median['ipopt_solve']:.4f} ms, nlsoft-min/chain's step "
-        f"{median['nlsoft_min_chain_step']:.4f} ms: at most {best:.1f}x (goal "
-        f"{GOAL_SPEEDUP:g}x); agreement with nlsoft-min {agreement}")
+        f"{median['rollout']:.4f}, with Newton {median['rollout_newton']:.4f}), complete "
+        f"{median['complete_step']:.4f} ms, IPOPT's solve {median['ipopt_solve']:.4f} ms, "
+        f"nlsoft-min/chain's step {median['nlsoft_min_chain_step']:.4f} ms: at most "
+        f"{best:.1f}x, complete {complete:.1f}x (goal {GOAL_SPEEDUP:g}x); agreement with "
+        f"nlsoft-min {agreement}")
     return {"n_params": model.n_params, "states": len(states), "median_ms": median,
             "p99_ms": {key: float(np.percentile(v, 99)) for key, v in ms.items()},
             "agreement_with_nlsoft_min": agreement,
-            "ipopt_over_floor": best, "ipopt_over_rollout": median["ipopt_solve"]
-            / median["rollout"]}
+            "ipopt_over_floor": best, "ipopt_over_complete_step": complete,
+            "ipopt_over_rollout": median["ipopt_solve"] / median["rollout"]}
 
 
 def main() -> None:

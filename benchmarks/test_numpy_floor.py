@@ -5,6 +5,7 @@ skips without it). Not part of tests/: numpy_floor.py builds on peers.py, which 
 CasADi, SciPy and PyTorch.
 """
 
+import numpy as np
 import pytest
 
 pytest.importorskip("casadi")
@@ -30,12 +31,14 @@ def loop_states(name, seconds=1.5):
 
 @pytest.mark.parametrize("name", ["fc", "gru", "lstm"])
 def test_floor_is_nlsoft_min_rollout(name):
-    """On the states of a short loop the floor's Y_hat, dY_hat/dU, Newton step and J terms
-    are nlsoft-min's to FLOOR_TOL."""
+    """On the states of a short loop the floor's Y_hat, dY_hat/dU, Newton step and J terms,
+    and the complete step's J (barrier included) and next estimate, are nlsoft-min's to
+    FLOOR_TOL; the complete step never raises J."""
     problem, states, starts = loop_states(name)
     floor = numpy_floor.Floor(problem.model, problem.config)
     worst = numpy_floor.check_floor(floor, problem, states, starts)  # raises above FLOOR_TOL
-    assert set(worst) == {"y_hat", "dy_hat_du", "newton_dU", "J_output_rate"}
+    assert set(worst) == {"y_hat", "dy_hat_du", "newton_dU", "J_output_rate", "complete_J",
+                          "complete_y_next", "complete_J_rise"}
     assert max(worst.values()) <= numpy_floor.FLOOR_TOL
 
 
@@ -68,3 +71,25 @@ def test_check_floor_catches_a_wrong_rate_weight():
     with pytest.raises(ValueError, match="does not compute") as error:
         numpy_floor.check_floor(floor, problem, states, starts)
     assert "'J_output_rate'" in str(error.value)
+
+
+def test_check_floor_catches_a_wrong_barrier():
+    """A barrier one part in a million too strong in the complete step fails."""
+    problem, states, starts = loop_states("fc")
+    floor = numpy_floor.Floor(problem.model, problem.config)
+    floor.s = floor.s * (1.0 + 1e-6)
+    with pytest.raises(ValueError, match="does not compute") as error:
+        numpy_floor.check_floor(floor, problem, states, starts)
+    assert "'complete_J'" in str(error.value)
+
+
+def test_the_complete_step_holds_on_bad_sensors():
+    """NaN or out-of-range sensors, or a NaN reference: a fault (None), as the controller."""
+    problem, states, starts = loop_states("fc")
+    floor = numpy_floor.Floor(problem.model, problem.config)
+    state, U0 = states[-1], starts[-1]
+    assert floor.complete_step(U0, state) is not None
+    for bad in (state._replace(l=np.full_like(state.l, np.nan)),
+                state._replace(l=state.l + 2.0),
+                state._replace(ref=np.full_like(state.ref, np.nan))):
+        assert floor.complete_step(U0, bad) is None
