@@ -306,6 +306,8 @@ class Floor:
         self.B_batch[:, :, -1] = 1.0
         self.windows_batch, self.program_batch = self.views(self.B_batch), self.h.program(B, float)
         self.u_past, self.y_past = np.zeros((model.n_d - 1, m)), np.zeros((model.d_d, N_OUTPUTS))
+        self.pole_lo, self.pole_hi = ctl.terms.lo.copy(), ctl.terms.hi.copy()  # (m,) each
+        self.ones_m = np.ones(m)  # (m,) sums the candidates' barrier terms in one dot
 
     def views(self, B):
         """[(window of call j, its output's slot)] of the buffer B, j = 0 .. N-1."""
@@ -377,61 +379,69 @@ class Floor:
             h.append(self.s * (1.0 / lower ** 3 + 1.0 / upper ** 3))
         return J, g, h
 
+    def cost_terms(self, U, state, o, D):
+        """(J, half g, half H) at U (m,) from the rollout's o and do/dU (Python floats):
+        Eqs. (cost), (cost1), (cost2) with the barrier, Gauss-Newton."""
+        e = o - (state.ref - self.y_offset) / self.y_scale  # (N*n,) on o
+        qD = D * self.q
+        u, lam = U.tolist(), self.lam.tolist()
+        du = [u[i] - float(state.u_prev[i]) for i in range(M_INPUTS)]
+        Jb, gb, hb = self.barrier(u)
+        J = float(np.dot(e * self.q, e)) + Jb + sum(lam[i] * du[i] * du[i]
+                                                    for i in range(M_INPUTS))
+        g = np.dot(qD, e).tolist()  # half the gradient
+        H = np.dot(qD, D.T).tolist()  # half the Hessian (C, C)
+        for i in range(M_INPUTS):
+            g[i] += lam[i] * du[i] + gb[i]
+            H[i][i] += lam[i] + hb[i]
+        return J, g, H
+
     def complete_step(self, U0, state):
-        """The floor with what the issue asks of every step besides: the sensors and the
-        references checked (held command on a fault), the barrier in J, g and H, damping
-        and projection onto the command box, J of the line search's candidates in one
-        batch (never higher than at U0), and the estimate and queues advanced. Returns
-        (U, J, y_hat_{k+1}) or None for a fault. A floor, not nlsoft-min's step: no tie
-        rule or blend, and its U need not be nlsoft-min's."""
+        """The floor with what the issue asks of every step besides: the sensors checked
+        against their range and the references to be finite (a fault holds the command),
+        the barrier in J, g and H, damping and projection onto the command box, J of the
+        line search's candidates in one batch (never higher than at U0), and the estimate
+        and queues advanced. Returns (U, J, y_hat_{k+1}) or None for a fault. A floor, not
+        nlsoft-min's step: no tie rule or blend, and its U need not be nlsoft-min's."""
         l, ref = state.l, state.ref
         lo_s, hi_s = self.sensor_range
         if not (lo_s <= l.min() and l.max() <= hi_s and math.isfinite(ref.sum())):
             return None  # NaN fails both comparisons
         o, D = self.rollout(U0, state)
-        qD = D * self.q
-        ref_o = (ref - self.y_offset) / self.y_scale  # (N*n,)
-        e = o - ref_o
-        u0 = U0.tolist()
-        du = [u0[i] - float(state.u_prev[i]) for i in range(M_INPUTS)]
-        Jb, gb, hb = self.barrier(u0)
-        J0 = float(np.dot(e * self.q, e)) + Jb + sum(lam * d * d for lam, d in
-                                                     zip(self.lam.tolist(), du))
-        g = (np.dot(qD, e) + self.lam * np.array(du)).tolist()  # half the gradient
-        H = np.dot(qD, D.T).tolist()  # half the Hessian (C, C)
-        for i in range(M_INPUTS):
-            g[i] += gb[i]
-            H[i][i] += self.lam[i] + hb[i]
-        scale = max(abs(H[0][0]) + abs(H[0][1]), abs(H[1][0]) + abs(H[1][1]))  # gershgorin
-        steps = []
+        J0, (g0, g1), ((H00, H01), (H10, H11)) = self.cost_terms(U0, state, o, D)
+        scale = max(abs(H00) + abs(H01), abs(H10) + abs(H11))  # gershgorin
+        (l0, h0), (l1, h1) = self.box
+        u00, u01 = U0.tolist()
+        candidates = []  # the Newton step times ALPHAS, then the damped ones, projected
         for mu in (0.0,) + TRUST_DAMPING:
-            a, b, c, d = H[0][0] + mu * scale, H[0][1], H[1][0], H[1][1] + mu * scale
-            det = a * d - b * c
+            a, d = H00 + mu * scale, H11 + mu * scale
+            det = a * d - H01 * H10
             if not (a > 0.0 and det > 0.0):  # not positive definite: no step of this mu
                 continue
-            step = [-(d * g[0] - b * g[1]) / det, -(a * g[1] - c * g[0]) / det]
-            steps += [[alpha * x for x in step] for alpha in ALPHAS] if mu == 0.0 else [step]
-        candidates = [[min(max(u0[i] + x[i], self.box[i][0]), self.box[i][1])
-                       for i in range(M_INPUTS)] for x in steps]
-        if not candidates:
-            return U0, J0, self.y_offset[:N_OUTPUTS] + self.model.y_scale * o[:N_OUTPUTS]
-        Uc = np.array(candidates)  # (B', m)
+            x0, x1 = -(d * g0 - H01 * g1) / det, -(a * g1 - H10 * g0) / det
+            for alpha in (ALPHAS if mu == 0.0 else (1.0,)):
+                candidates.append([min(max(u00 + alpha * x0, l0), h0),
+                                   min(max(u01 + alpha * x1, l1), h1)])
         m, n, N, rows = M_INPUTS, N_OUTPUTS, self.N, len(candidates)
-        self.fill(self.B_batch[:rows], Uc[:, None, :], state)
-        self.h.rollout([(w[:rows], out[:rows]) for w, out in self.windows_batch]
-                       if rows < len(self.B_batch) else self.windows_batch, self.program_batch)
-        O = self.B_batch[:rows, N - 1::-1, m:m + n].reshape(rows, N * n)  # (B', N*n)
-        E = O - ref_o
-        dU = Uc - state.u_prev
-        costs = (np.dot(E * E, self.q) + np.dot(dU * dU, self.lam)).tolist()
         best, J = -1, J0
-        for i, U in enumerate(candidates):
-            J_i = costs[i] + self.barrier(U)[0]
-            if J_i < J:
-                best, J = i, J_i
+        if rows:
+            Uc = np.array(candidates)  # (B', m)
+            self.fill(self.B_batch[:rows], Uc[:, None, :], state)
+            self.h.rollout([(w[:rows], out[:rows]) for w, out in self.windows_batch]
+                           if rows < len(self.B_batch) else self.windows_batch,
+                           self.program_batch)
+            O = self.B_batch[:rows, N - 1::-1, m:m + n].reshape(rows, N * n)  # (B', N*n)
+            E = O - (ref - self.y_offset) / self.y_scale
+            dU = Uc - state.u_prev
+            costs = (np.dot(E * E, self.q) + np.dot(dU * dU, self.lam)
+                     + np.dot(self.s / (Uc - self.pole_lo) + self.s / (self.pole_hi - Uc),
+                              self.ones_m)).tolist()  # (B',) J less barrier_zero
+            for i in range(rows):
+                if costs[i] - self.barrier_zero < J:
+                    best, J = i, costs[i] - self.barrier_zero
         U = Uc[best] if best >= 0 else U0
-        o_next = O[best, :n] if best >= 0 else self.values(U0, state)[:n]
-        y_next = self.model.y_offset + self.model.y_scale * o_next  # (n,) y_hat_{k+1} [mm]
+        o_next = O[best, :n] if best >= 0 else o[:n]  # y_hat_{k+1} on o, at the U taken
+        y_next = self.model.y_offset + self.model.y_scale * o_next  # (n,) [mm]
         self.u_past[1:] = state.u_past[:-1]  # the queues, as the controller's advance
         self.u_past[0] = U
         self.y_past[1:] = state.y_past[:-1]
@@ -442,12 +452,16 @@ class Floor:
 def check_floor(floor: Floor, problem, states, starts) -> dict:
     """Max relative difference of the floor's Y_hat, dY_hat/dU, Newton step dU and J
     terms (``check``) to nlsoft-min's (its predictor, "chain", and the Gauss-Newton step
-    and J terms from CostTerms' matrices, solved by np.linalg.solve) over the given
-    states, at each warm start U0 and at U0 + CHECK_DU_RAD (the warm start equals the
-    last command, so only there do the rate terms count); ValueError above FLOOR_TOL."""
+    and J terms from CostTerms' matrices, solved by np.linalg.solve), and of the
+    complete step's J, g and H (CostTerms.cost_gradient_hessian, halved), the J of the U
+    it takes (CostTerms.cost) and its next estimate (the predictor); with how far J rose
+    (relative) and how far U left the command box [rad], both 0 when right. Over the
+    given states, at each warm start U0 and at U0 + CHECK_DU_RAD (the warm start equals
+    the last command, so only there do the rate terms count); ValueError above FLOOR_TOL."""
     c, t = problem.config, problem.terms
     worst = {"y_hat": 0.0, "dy_hat_du": 0.0, "newton_dU": 0.0, "J_output_rate": 0.0,
-             "complete_J": 0.0, "complete_y_next": 0.0, "complete_J_rise": 0.0}
+             "complete_J0": 0.0, "complete_g": 0.0, "complete_H": 0.0, "complete_J_taken": 0.0,
+             "complete_y_next": 0.0, "complete_J_rise": 0.0, "complete_outside_box": 0.0}
     for state, U0 in zip(states, starts):
         for U in (U0, U0 + np.array(peers.CHECK_DU_RAD)):
             Y_ref, X = predict_horizon(problem.model, U[None, :], state.u_past,
@@ -463,15 +477,24 @@ def check_floor(floor: Floor, problem, states, starts) -> dict:
                        ("dy_hat_du", floor.y_scale * D, D_ref.T),
                        ("newton_dU", floor.newton(U, state) - U, -np.linalg.solve(H, g)),
                        ("J_output_rate", floor.check(U, state), J_ref))
+            J_c, g_c, H_c = t.cost_gradient_hessian(Y_ref[0], state.ref, D_ref, None, U,
+                                                    state.u_prev)
+            J_f, g_f, H_f = floor.cost_terms(U, state, o, D)
+            figures += (("complete_J0", J_f, J_c), ("complete_g", np.array(g_f), 0.5 * g_c),
+                        ("complete_H", np.array(H_f), 0.5 * H_c))
             done = floor.complete_step(U, state)  # None: a fault, none in these loops
             U_new, J_new, y_next = done if done is not None else (U, np.nan, np.nan)
             Y_new, _ = predict_horizon(problem.model, U_new[None, :], state.u_past,
                                        state.y_past, state.l, c.N, c.Nc)
             J_start = problem.cost(U, state)
-            figures += (("complete_J", J_new, problem.cost(U_new, state)),
+            figures += (("complete_J_taken", J_new, problem.cost(U_new, state)),
                         ("complete_y_next", y_next, Y_new[0, :N_OUTPUTS]))
             worst["complete_J_rise"] = max(worst["complete_J_rise"],
                                            (J_new - J_start) / abs(J_start))
+            outside = np.maximum(problem.lo - U_new, U_new - problem.hi)  # > 0: out of the box
+            worst["complete_outside_box"] = max(worst["complete_outside_box"],
+                                                float(np.max(outside)) if np.any(outside > 0)
+                                                else 0.0)
             for key, mine, ref in figures:
                 worst[key] = max(worst[key],
                                  float(np.max(np.abs(mine - ref)) / np.max(np.abs(ref))))

@@ -37,8 +37,9 @@ def test_floor_is_nlsoft_min_rollout(name):
     problem, states, starts = loop_states(name)
     floor = numpy_floor.Floor(problem.model, problem.config)
     worst = numpy_floor.check_floor(floor, problem, states, starts)  # raises above FLOOR_TOL
-    assert set(worst) == {"y_hat", "dy_hat_du", "newton_dU", "J_output_rate", "complete_J",
-                          "complete_y_next", "complete_J_rise"}
+    assert set(worst) == {"y_hat", "dy_hat_du", "newton_dU", "J_output_rate", "complete_J0",
+                          "complete_g", "complete_H", "complete_J_taken", "complete_y_next",
+                          "complete_J_rise", "complete_outside_box"}
     assert max(worst.values()) <= numpy_floor.FLOOR_TOL
 
 
@@ -74,13 +75,23 @@ def test_check_floor_catches_a_wrong_rate_weight():
 
 
 def test_check_floor_catches_a_wrong_barrier():
-    """A barrier one part in a million too strong in the complete step fails."""
+    """A barrier one part in a million too strong fails; so do its gradient with the
+    wrong sign and its second derivative ten times too large, which leave J right (a
+    review found the check passed those)."""
     problem, states, starts = loop_states("fc")
     floor = numpy_floor.Floor(problem.model, problem.config)
     floor.s = floor.s * (1.0 + 1e-6)
     with pytest.raises(ValueError, match="does not compute") as error:
         numpy_floor.check_floor(floor, problem, states, starts)
-    assert "'complete_J'" in str(error.value)
+    assert "'complete_J0'" in str(error.value)
+    for wrong, key in ((lambda J, g, h: (J, [-x for x in g], h), "'complete_g'"),
+                       (lambda J, g, h: (J, g, [10.0 * x for x in h]), "'complete_H'")):
+        floor = numpy_floor.Floor(problem.model, problem.config)
+        right = floor.barrier
+        floor.barrier = lambda U, right=right, wrong=wrong: wrong(*right(U))
+        with pytest.raises(ValueError, match="does not compute") as error:
+            numpy_floor.check_floor(floor, problem, states, starts)
+        assert key in str(error.value) and "'complete_J0'" not in str(error.value)
 
 
 def test_the_complete_step_holds_on_bad_sensors():
