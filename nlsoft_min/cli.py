@@ -108,25 +108,24 @@ def _positive(name, value):
 # is 60 s of the twin and about 2 MB of memory (collect --repeats 10 peaked 15 MB above
 # --repeats 1), before training makes its windows; 1e9 repeats grew memory for good.
 MAX_REPEATS = 1000
-
-
 # Most closed-loop runs a command makes per path: each is a run of the path on the twin
 # (the Eight: 20 s of twin time, about 1 s here); 1e8 runs never ended.
 MAX_RUNS = 1000
 
 
+def _count(name, value, top, each):
+    """InputError unless 1 <= value <= top; ``each`` says what one of them costs."""
+    _positive(name, value)
+    if value > top:
+        raise InputError(f"{name} {value}: at most {top} (each is {each})")
+
+
 def _runs(value):
-    _positive("--runs", value)
-    if value > MAX_RUNS:
-        raise InputError(f"--runs {value}: at most {MAX_RUNS} (each is a closed-loop run "
-                         "of the path on the twin)")
+    _count("--runs", value, MAX_RUNS, "a closed-loop run of the path on the twin")
 
 
 def _repeats(value):
-    _positive("--repeats", value)
-    if value > MAX_REPEATS:
-        raise InputError(f"--repeats {value}: at most {MAX_REPEATS} (each is 60 s of the "
-                         "twin, about 2 MB of data)")
+    _count("--repeats", value, MAX_REPEATS, "60 s of the twin, about 2 MB of data")
 
 
 OUTPUT_FILES = ("json", "csv", "plot", "markdown")  # file options whose folder must exist

@@ -437,13 +437,10 @@ def _load_npz(path: Path) -> np.ndarray:
     _check_npz_sizes(path)
     try:
         z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):  # one .npy array, not an archive
-            raise InputError(f"{path}: a single .npy array, not a .npz archive (expected "
-                             "numeric arrays t, u, l, y as written by numpy.savez)")
-        with z:
-            arrays = {name: z[name] for name in z.files}
-    except InputError:  # an InputError is a ValueError, which NPZ_ERRORS holds
-        raise
+        single = not isinstance(z, np.lib.npyio.NpzFile)  # one .npy array, no archive
+        if not single:
+            with z:
+                arrays = {name: z[name] for name in z.files}
     except NPZ_ERRORS as e:
         raise InputError(
             f"{path}: not a valid .npz file (expected numeric arrays t, u, l, y "
@@ -451,6 +448,9 @@ def _load_npz(path: Path) -> np.ndarray:
         ) from e
     except MemoryError:  # a header that claims a vast shape
         raise InputError(f"{path}: an array larger than this machine's memory") from None
+    if single:
+        raise InputError(f"{path}: a single .npy array, not a .npz archive (expected "
+                         "numeric arrays t, u, l, y as written by numpy.savez)")
     for name, a in arrays.items():
         if not isinstance(a, np.ndarray):  # a member that is no .npy file comes as bytes
             raise InputError(f"{path}: member '{name}' is not a numpy array (.npy)")

@@ -79,10 +79,11 @@ def _target(name, path) -> Path:
     link); InputError naming ``name`` if it exists and is not a regular file, or is one
     this user may not write (replacing it would only need the folder's permission)."""
     target = Path(os.path.realpath(path))
-    if target.exists() and not target.is_file():
-        raise InputError(f"{name}: not a regular file (a device or a pipe?), not replaced")
-    if target.exists() and not os.access(target, os.W_OK):
-        raise InputError(f"{name}: the file is read-only, not replaced")
+    if target.exists():
+        if not target.is_file():
+            raise InputError(f"{name}: not a regular file (a device or a pipe?), not replaced")
+        if not os.access(target, os.W_OK):
+            raise InputError(f"{name}: the file is read-only, not replaced")
     return target
 
 
