@@ -298,7 +298,8 @@ class Floor:
         # complete_step: the controller's command box, barrier, sensor range and the line
         # search's batch of candidates (solver.newton_iteration: ALPHAS, TRUST_DAMPING)
         self.box = list(zip(ctl.lo.tolist(), ctl.hi.tolist()))  # [(lo_i, hi_i)] [rad]
-        self.poles = list(zip(ctl.terms.lo.tolist(), ctl.terms.hi.tolist()))
+        self.pole_lo, self.pole_hi = ctl.terms.lo.copy(), ctl.terms.hi.copy()  # (m,) each
+        self.poles = list(zip(self.pole_lo.tolist(), self.pole_hi.tolist()))  # as floats
         self.s, self.barrier_zero = ctl.terms.s, float(np.sum(ctl.terms.barrier_zero))
         self.sensor_range = ctl.config.sensor_range
         B = len(ALPHAS) + len(TRUST_DAMPING)
@@ -306,7 +307,6 @@ class Floor:
         self.B_batch[:, :, -1] = 1.0
         self.windows_batch, self.program_batch = self.views(self.B_batch), self.h.program(B, float)
         self.u_past, self.y_past = np.zeros((model.n_d - 1, m)), np.zeros((model.d_d, N_OUTPUTS))
-        self.pole_lo, self.pole_hi = ctl.terms.lo.copy(), ctl.terms.hi.copy()  # (m,) each
         self.ones_m = np.ones(m)  # (m,) sums the candidates' barrier terms in one dot
 
     def views(self, B):
@@ -343,16 +343,24 @@ class Floor:
         self.h.rollout(self.windows_value, self.program_value)
         return self.B_value[0, N - 1::-1, m:m + n].reshape(N * n)
 
+    def gauss_newton(self, U, state, o, D):
+        """(e (N*n,) on o, du [rad], half g, half H) of the output and rate terms at U
+        (m,) from the rollout's o and do/dU (C, N*n); du, g and H in Python floats."""
+        e = o - (state.ref - self.y_offset) / self.y_scale
+        qD = D * self.q
+        u, lam = U.tolist(), self.lam.tolist()
+        du = [u[i] - float(state.u_prev[i]) for i in range(M_INPUTS)]
+        g = np.dot(qD, e).tolist()  # half the gradient
+        H = np.dot(qD, D.T).tolist()  # half the Hessian (C, C)
+        for i in range(M_INPUTS):
+            g[i] += lam[i] * du[i]
+            H[i][i] += lam[i]
+        return e, du, g, H
+
     def newton(self, U, state):
         """U + dU from the Gauss-Newton gradient and Hessian at U (output and rate terms)."""
         o, D = self.rollout(U, state)  # (N*n,), (C, N*n)
-        qD = D * self.q
-        e = o - (state.ref - self.y_offset) / self.y_scale  # (N*n,) on o
-        du = U - state.u_prev  # (m,)
-        g = (np.dot(qD, e) + self.lam * du).tolist()  # half the gradient
-        H = np.dot(qD, D.T).tolist()  # half the Hessian (C, C)
-        H[0][0] += self.lam[0]
-        H[1][1] += self.lam[1]
+        _, _, g, H = self.gauss_newton(U, state, o, D)
         det = H[0][0] * H[1][1] - H[0][1] * H[1][0]
         return U - np.array([(H[1][1] * g[0] - H[0][1] * g[1]) / det,
                              (H[0][0] * g[1] - H[1][0] * g[0]) / det])
@@ -382,18 +390,14 @@ class Floor:
     def cost_terms(self, U, state, o, D):
         """(J, half g, half H) at U (m,) from the rollout's o and do/dU (Python floats):
         Eqs. (cost), (cost1), (cost2) with the barrier, Gauss-Newton."""
-        e = o - (state.ref - self.y_offset) / self.y_scale  # (N*n,) on o
-        qD = D * self.q
-        u, lam = U.tolist(), self.lam.tolist()
-        du = [u[i] - float(state.u_prev[i]) for i in range(M_INPUTS)]
-        Jb, gb, hb = self.barrier(u)
+        e, du, g, H = self.gauss_newton(U, state, o, D)
+        Jb, gb, hb = self.barrier(U.tolist())
+        lam = self.lam.tolist()
         J = float(np.dot(e * self.q, e)) + Jb + sum(lam[i] * du[i] * du[i]
                                                     for i in range(M_INPUTS))
-        g = np.dot(qD, e).tolist()  # half the gradient
-        H = np.dot(qD, D.T).tolist()  # half the Hessian (C, C)
         for i in range(M_INPUTS):
-            g[i] += lam[i] * du[i] + gb[i]
-            H[i][i] += lam[i] + hb[i]
+            g[i] += gb[i]
+            H[i][i] += hb[i]
         return J, g, H
 
     def complete_step(self, U0, state):

@@ -43,13 +43,19 @@ def test_floor_is_nlsoft_min_rollout(name):
     assert max(worst.values()) <= numpy_floor.FLOOR_TOL
 
 
+def check_failure(floor, problem, states, starts) -> str:
+    """The message of check_floor's ValueError for a floor that must fail it."""
+    with pytest.raises(ValueError, match="does not compute") as error:
+        numpy_floor.check_floor(floor, problem, states, starts)
+    return str(error.value)
+
+
 def test_check_floor_catches_a_wrong_value():
     """A floor whose biases are off by one part in a million fails the check."""
     problem, states, starts = loop_states("fc")
     floor = numpy_floor.Floor(problem.model, problem.config)
     floor.h.bias = floor.h.bias * (1.0 + 1e-6)
-    with pytest.raises(ValueError, match="does not compute"):
-        numpy_floor.check_floor(floor, problem, states, starts)
+    check_failure(floor, problem, states, starts)
 
 
 @pytest.mark.parametrize("name", ["fc", "gru"])
@@ -58,9 +64,8 @@ def test_check_floor_catches_a_wrong_derivative(name):
     problem, states, starts = loop_states(name)
     floor = numpy_floor.Floor(problem.model, problem.config)
     floor.B_dual[:, :floor.N + 1, :M_INPUTS] *= 1.0 + 1e-6
-    with pytest.raises(ValueError, match="does not compute") as error:
-        numpy_floor.check_floor(floor, problem, states, starts)
-    assert "'dy_hat_du'" in str(error.value) and "'y_hat'" not in str(error.value)
+    message = check_failure(floor, problem, states, starts)
+    assert "'dy_hat_du'" in message and "'y_hat'" not in message
 
 
 def test_check_floor_catches_a_wrong_rate_weight():
@@ -69,9 +74,7 @@ def test_check_floor_catches_a_wrong_rate_weight():
     problem, states, starts = loop_states("fc")
     floor = numpy_floor.Floor(problem.model, problem.config)
     floor.lam = floor.lam * (1.0 + 1e-6)
-    with pytest.raises(ValueError, match="does not compute") as error:
-        numpy_floor.check_floor(floor, problem, states, starts)
-    assert "'J_output_rate'" in str(error.value)
+    assert "'J_output_rate'" in check_failure(floor, problem, states, starts)
 
 
 def test_check_floor_catches_a_wrong_barrier():
@@ -81,17 +84,14 @@ def test_check_floor_catches_a_wrong_barrier():
     problem, states, starts = loop_states("fc")
     floor = numpy_floor.Floor(problem.model, problem.config)
     floor.s = floor.s * (1.0 + 1e-6)
-    with pytest.raises(ValueError, match="does not compute") as error:
-        numpy_floor.check_floor(floor, problem, states, starts)
-    assert "'complete_J0'" in str(error.value)
+    assert "'complete_J0'" in check_failure(floor, problem, states, starts)
     for wrong, key in ((lambda J, g, h: (J, [-x for x in g], h), "'complete_g'"),
                        (lambda J, g, h: (J, g, [10.0 * x for x in h]), "'complete_H'")):
         floor = numpy_floor.Floor(problem.model, problem.config)
         right = floor.barrier
         floor.barrier = lambda U, right=right, wrong=wrong: wrong(*right(U))
-        with pytest.raises(ValueError, match="does not compute") as error:
-            numpy_floor.check_floor(floor, problem, states, starts)
-        assert key in str(error.value) and "'complete_J0'" not in str(error.value)
+        message = check_failure(floor, problem, states, starts)
+        assert key in message and "'complete_J0'" not in message
 
 
 def test_the_complete_step_holds_on_bad_sensors():
