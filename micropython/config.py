@@ -89,7 +89,7 @@ SERVO_STOP_ERRORS = ("input voltage", "angle limit", "overheating", "overload")
 
 # ------------------------------------------------------------------------ calibration
 # Poses [deg] (servo 1, servo 2) driven through by App.calibrate, which keeps the maximum of
-# every channel (the authors' normalisation, FACTS.md; their poses are not published): the
+# every channel (the authors' normalisation, docs/facts.md; their poses are not published): the
 # start pose, the corners of the command square, its centre, and back to the start pose.
 CALIBRATION_POSES_DEG = ((-70.0, -50.0), (-100.0, -100.0), (50.0, -100.0), (50.0, 50.0),
                          (-100.0, 50.0), (-25.0, -25.0), (-70.0, -50.0))

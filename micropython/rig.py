@@ -141,7 +141,7 @@ class DynamixelBus:
 def normalise(raw, max_raw, out):
     """l_i = raw_i / max_raw_i clipped to [0, 1], written into ``out`` (w,) and returned.
 
-    The authors' normalisation (FACTS.md): each channel over its calibration maximum. A
+    The authors' normalisation (docs/facts.md): each channel over its calibration maximum. A
     non-finite raw value becomes NaN, which the controller rejects as a sensor fault.
     """
     for i in range(len(out)):

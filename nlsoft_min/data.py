@@ -12,7 +12,7 @@ Notation:
     n_d, d_d     how many past inputs / positions the model sees
     p            model input length, p = n_d m + d_d n + w
 
-Time alignment (FACTS.md, "Time alignment decides everything"): row t of a log holds
+Time alignment (docs/facts.md, "Time alignment decides everything"): row t of a log holds
 the time t_s, the sensors l_t and position y_t read at sample t, and the command u_t
 computed after reading them and applied during [t, t+1). A model row predicts y_{t+1}
 from u_t, ..., u_{t-n_d+1}, y_t, ..., y_{t-d_d+1} and l_t.

@@ -11,7 +11,7 @@ logged at 120 Hz. The paper shows the stages only as a plot; the stages here fol
    2 Hz per servo, detuned between the servos so the path in (u0, u1) is Lissajous-like
    and covers the plane (couples the tendons and excites the dynamics);
 3. random steps and ramps: random levels held for random times, a share of the levels
-   drawn near the start pose (FACTS.md, "Coverage matters": dwell near the operating
+   drawn near the start pose (docs/facts.md, "Coverage matters": dwell near the operating
    region as well as sweeping the range).
 
 Notation (shapes in comments):
@@ -59,14 +59,14 @@ STAGE3_RETURN_S = 1.0  # [s] linear ramp back to the start pose, so every repeat
 STAGE3_HOLD_S = (0.1, 2.0)  # [s] uniform hold time: 0.1 s is ~a servo's settle time, 2 s
 # lets the mesh creep and settle (step response and steady state both in the data)
 STAGE3_RAMP_SHARE = 0.3  # share of segments that ramp to their level instead of stepping
-STAGE3_NEAR_START_SHARE = 0.5  # share of levels drawn near the start pose (FACTS.md:
+STAGE3_NEAR_START_SHARE = 0.5  # share of levels drawn near the start pose (docs/facts.md:
 # a full-range random excitation put only 3 % of samples within 0.3 rad of it)
 STAGE3_NEAR_START_RAD = 0.3  # [rad] half-width of the box around the start pose
 STAGE3_AT_START_SHARE = 0.2  # share of levels exactly at the start pose: every closed-loop
 # run starts at rest there, and without such rests the models learned a drift of 1-3 mm
 # per 100 ms at rest at the start pose (docs/controller.md)
 
-# Loads hung on during collection (the rig's operator hangs weights on and off; FACTS.md,
+# Loads hung on during collection (the rig's operator hangs weights on and off; docs/facts.md,
 # "Coverage matters"): without them the models never see the sensors of a loaded mesh and
 # the controller cannot tell a load from a move (docs/results.md, "Robustness").
 LOAD_HOLD_S = (2.0, 8.0)  # [s] uniform time a load stays on or off: long next to the mesh's

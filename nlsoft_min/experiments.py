@@ -45,7 +45,7 @@ LOAD_WINDOW_S = (4.0, 8.0)  # [s] load on .. off
 EM_WINDOW_S = (10.0, 12.0)  # [s] interference on .. off
 EM_AMPLITUDE = 0.05  # PlantParams.em_disturbance during the EM window (fraction of full scale)
 # Output weights Q of the disturbance experiment [1/mm^2]: the authors' FC script's
-# Q = diag(1e-3, 1e3, 1e3) per m^2 against Lambda = I (FACTS.md), y0 all but free. The
+# Q = diag(1e-3, 1e3, 1e3) per m^2 against Lambda = I (docs/facts.md), y0 all but free. The
 # load pushes y0 up and y2 down, where either servo moves them together: with Q = I the
 # best constant command on the twin's true position leaves 0.79 of the y2 drop
 # (benchmarks/disturb_bound.py), far from rejection_ratio 0.5.

@@ -9,7 +9,7 @@ into alpha (Fig. pipeline (C)). Three substructures, as in the paper:
     lstm = [LSTM(5), Dense(5, tanh), Dense(3, tanh)]       n_d = 2, d_d = 1, p = 18
 
 (The paper's text says Dense(5) for fc; its 243-parameter count and the authors'
-released model use 8 units, FACTS.md.) n_d, d_d are chosen so every model fits in
+released model use 8 units, docs/facts.md.) n_d, d_d are chosen so every model fits in
 2.3 kB as float32: 243, 468 and 548 parameters, 972, 1872 and 2192 bytes. GRU and
 LSTM see one time step per call; memory comes from the recursion through alpha.
 Carrying their hidden state from call to call is an option (``carry_state``), off by

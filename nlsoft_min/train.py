@@ -10,7 +10,7 @@ The training problem is posed through one function, ``rollout_loss``:
 - teacher forcing (K = 1): alpha holds measured past positions, as in the paper's
   offline error;
 - K-step rollouts (K > 1): alpha is fed the model's own predictions, as the controller
-  feeds it (FACTS.md: "Judge models the way the controller uses them"). Gradients flow
+  feeds it (docs/facts.md: "Judge models the way the controller uses them"). Gradients flow
   back through the fed-back predictions (back-propagation through the recursion). The
   sensors are either held at l_t over the K steps, as over the controller's horizon, or
   read afresh each step, as when the controller's estimate of y runs from sample to
@@ -28,7 +28,7 @@ from nlsoft_min.data import Dataset, windows
 from nlsoft_min.errors import InputError
 from nlsoft_min.model import ARCHITECTURES, M_INPUTS, N_OUTPUTS, RecursiveModel, fit_normalisation
 
-AXIS_WEIGHTS = np.array([0.2, 0.4, 0.4])  # per-axis loss weights of the authors' code (FACTS.md)
+AXIS_WEIGHTS = np.array([0.2, 0.4, 0.4])  # the authors' per-axis loss weights (docs/facts.md)
 EVAL_HORIZON = 10  # K of the rollout error: 83 ms at 120 Hz, a controller-sized horizon
 
 

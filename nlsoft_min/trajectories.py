@@ -3,7 +3,7 @@
 Paper, Sec. "Results": the controller follows three reference paths y_ref(t) given
 relative to a neutral point y_{.,0} (the end effector's position at rest at the start
 pose, measured before the run). With the paper's misplaced ``t`` put back inside the
-trigonometric functions (FACTS.md), they are
+trigonometric functions (docs/facts.md), they are
 
     Eight:    y_ref(t) = { A sin^2(w t),  B sin(w t) cos(w t),  C sin(w t) } + y_0
     Pringle:  y_ref(t) = { A (y2^2/B^2 - y1^2/C^2),  B cos(2 pi w t),  C sin(2 pi w t) } + y_0
@@ -124,7 +124,7 @@ def _assemble(name, neutral_mm, offset_mm, t, s, y0_per_y2) -> Path:
     With y0_per_y2 = None the paper's y0 term stays. Otherwise y0 - y0_0 is replaced by
     y0_per_y2 (y2 - y2_0): a two-servo plant settles on a surface, and a y0 off it is a
     target no controller can reach (the paper's rig had the same two servos; the authors'
-    controller weighted y0 by 1e-3, FACTS.md).
+    controller weighted y0 by 1e-3, docs/facts.md).
     """
     y_0 = _neutral(neutral_mm)
     r = ramp(t)[:, None]  # (T, 1)

@@ -91,7 +91,7 @@ def test_stage3_dwells_near_the_start_pose(U):
     stage3 = U[:, N1 + N2 : -RETURN]  # (20, n3, 2), without the final ramp
     near = np.all(np.abs(stage3 - P.u_start_rad) <= ex.STAGE3_NEAR_START_RAD, axis=-1)
     share = near.mean()
-    # FACTS.md: a full-range random excitation put ~3 % of samples there.
+    # docs/facts.md: a full-range random excitation put ~3 % of samples there.
     assert 0.3 <= share <= 0.8, f"share of stage-3 samples near start = {share:.3f}"
     assert near.mean(axis=1).min() > 0.05  # every repeat dwells there
 

@@ -39,7 +39,7 @@ def test_sizes_fit_the_flash_budget(arch):
 
 
 def test_fc_matches_the_authors_released_model():
-    # FACTS.md: Dense(8, relu) -> Dense(3, tanh) on 26 inputs = 243 parameters.
+    # docs/facts.md: Dense(8, relu) -> Dense(3, tanh) on 26 inputs = 243 parameters.
     model = RecursiveModel("fc")
     assert [(layer.kind, layer.n_out) for layer in model.layers] == [("dense", 8), ("dense", 3)]
     assert [layer.activation for layer in model.layers] == ["relu", "tanh"]

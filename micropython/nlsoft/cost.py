@@ -18,7 +18,7 @@ with the honest shape (C, C), C = Nc*m (the paper writes Nc x Nc), D = dY_hat/dU
 d2_r the Hessian of output r ((N*n, C*C), or None for Gauss-Newton). The paper's
 Q (D o D) is taken as D^T Q D, the Hessian of ||e||_Q^2 with e linear in U (for one
 output and a diagonal Q, Q (D o D) is its diagonal); the barrier's second derivative
-belongs on the diagonal only (the authors' code added it to every entry, FACTS.md).
+belongs on the diagonal only (the authors' code added it to every entry, docs/facts.md).
 The paper's rate sum runs to j = Nc; that term is zero, as u repeats after u_{k+Nc-1}.
 
 Mirrors nlsoft_min/cost.py line for line (the MicroPython/ulab port); every
