@@ -220,9 +220,9 @@ def _train_config(args) -> TrainConfig:
     for name in ("epochs", "rollout_epochs", "folds"):
         _positive("--" + name.replace("_", "-"), getattr(args, name))
     for name in ("rollout_fresh_steps", "rollout_held_steps"):
-        if getattr(args, name) < 0:
+        if getattr(args, name) < 0 or getattr(args, name) == 1:  # 1 step: stage 1's loss
             raise InputError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be 0 "
-                             "(off) or more")
+                             "(off) or at least 2 (one step is the teacher-forced loss)")
     return TrainConfig(epochs=args.epochs, rollout_fresh_steps=args.rollout_fresh_steps,
                        rollout_held_steps=args.rollout_held_steps,
                        rollout_epochs=args.rollout_epochs,
@@ -771,9 +771,11 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--epochs", type=int, default=TrainConfig.epochs)
         q.add_argument("--rollout-fresh-steps", type=int,
                        default=TrainConfig.rollout_fresh_steps,
-                       help="K of the fine-tuning rollouts with sensors read afresh (0: off)")
+                       help="K of the fine-tuning rollouts with sensors read afresh "
+                       "(0: off, else at least 2)")
         q.add_argument("--rollout-held-steps", type=int, default=TrainConfig.rollout_held_steps,
-                       help="K of the fine-tuning rollouts with sensors held (0: off)")
+                       help="K of the fine-tuning rollouts with sensors held "
+                       "(0: off, else at least 2)")
         q.add_argument("--rollout-epochs", type=int, default=TrainConfig.rollout_epochs)
         q.add_argument("--seed", type=int, default=None,
                        help="initialisation and shuffling seed (train: 0; train-all: "

@@ -143,6 +143,11 @@ def test_bad_values_and_arguments(tmp_path):
     assert_clean_error(run("frobnicate"), "frobnicate")
     assert not (tmp_path / "a.csv").exists()
     assert_clean_error(run("train-all", "--models", "rnn", "--out-dir", tmp_path), "rnn")
+    for k in (-1, 1):  # a 1-step rollout is stage 1's loss: it once switched the term off
+        for option in ("--rollout-fresh-steps", "--rollout-held-steps"):
+            assert_clean_error(run("train", "--model", "fc", "--data", tmp_path / "none.csv",
+                                   "--out", tmp_path / "w.json", option, k),
+                               f"{option} {k}: must be")
     assert not any(tmp_path.iterdir())
 
 
