@@ -725,7 +725,8 @@ def cmd_hil(args) -> int:
                           args.seconds, args.seed, _config(args), args.rate, log=_log)
     if args.csv:
         _write_text(args.csv, run_csv(result))
-    print(json.dumps(doc))
+    if "-" not in (args.csv, args.json):  # standard output is free: the report as one line
+        print(json.dumps(doc))
     _write_json(args.json, doc)
     return _hil_verdict(doc)
 

@@ -361,6 +361,19 @@ def test_hil_fails_when_the_board_stops_on_its_own(tmp_path, capsys):
     assert doc["fresh_commands"] < cli.HIL_MIN_FRESH * doc["steps"] and not doc["stop_acked"]
 
 
+def test_hil_standard_output_carries_one_thing(capsys):
+    """--csv - gives a CSV alone and --json - the report once; it used to print the
+    report's line after the CSV, and the report twice."""
+    run = ["hil", "--simulate-device", "--seconds", "1.5", "--rate", "0"]
+    assert cli.main(run + ["--csv", "-"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("t,ref_y0,")
+    assert all(len(np.array(line.split(","), dtype=float)) == 12 for line in lines[1:])
+    assert cli.main(run + ["--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)  # one document, nothing else
+    assert doc["steps"] == len(lines) - 1 > 100 and doc["fresh_commands"] == doc["steps"]
+
+
 def test_hil_on_the_simulated_device_equals_in_process_control(tmp_path, capsys):
     js, csv = tmp_path / "hil.json", tmp_path / "hil.csv"
     assert cli.main(["hil", "--simulate-device", "--seconds", "8.5", "--rate", "0",
