@@ -1,4 +1,4 @@
-"""The ``nlsoft-min`` command line: collect, train, train-all, evaluate, demo.
+"""The nlsoft-min command line: collect data, train models, control the twin, serve the board.
 
 Bad input (a missing or malformed file, an unknown model name, a bad value) ends with
 one line on stderr naming the file or value and the problem, and exit status 2;
@@ -324,11 +324,15 @@ def _once(option, values) -> None:
         raise InputError(f"{option} {repeated[0]}: given twice")
 
 
-def _evaluate_models(paths, dataset, source) -> dict:
-    """{label: errors} per weights file; the label is the model's architecture, or the
-    file as given when two files hold the same architecture (your GRU beside ours)."""
+def _load_models(paths) -> list:
+    """[(path as given, model)] for ``--weights``, every file validated."""
     _once("--weights", paths)
-    models = [(str(p), _load_weights(p)) for p in paths]  # validate every file first
+    return [(str(p), _load_weights(p)) for p in paths]
+
+
+def _evaluate_models(models, dataset, source) -> dict:
+    """{label: errors} per (path, model); the label is the model's architecture, or the
+    file as given when two files hold the same architecture (your GRU beside ours)."""
     archs = [model.architecture for _, model in models]
     results = {}
     for path, model in models:
@@ -360,6 +364,7 @@ def _print_evaluation(results, title) -> None:
 
 
 def cmd_evaluate(args) -> int:
+    models = _load_models(args.weights)  # before the data: fresh twin data take a while
     if args.data:
         dataset = data.load(args.data)
         title = f"{args.data}: {len(dataset)} samples"
@@ -367,7 +372,7 @@ def cmd_evaluate(args) -> int:
         _repeats(args.repeats)
         dataset = data.collect(args.repeats, args.seed, log=_log)
         title = f"fresh twin data: {args.repeats} repeats, seed {args.seed}"
-    results = _evaluate_models(args.weights, dataset, args.data or "the fresh twin data")
+    results = _evaluate_models(models, dataset, args.data or "the fresh twin data")
     _print_evaluation(results, title)
     _write_json(args.json, results)
     return 0
@@ -535,6 +540,7 @@ def cmd_disturb(args) -> int:
         from nlsoft_min import figures
         _check_out("--plot", args.plot, (".png",))
         figures.pyplot()
+    check_mass("--load-g", args.load_g)  # named as typed (disturb checks it as load_g)
     model = _controller_weights(args.weights)
     config = _config(args, experiments.DISTURB_Q, experiments.DISTURB_LAM)
     doc = experiments.disturb(model, args.seed, config, args.load_g, path=args.path)

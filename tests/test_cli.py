@@ -143,6 +143,11 @@ def test_bad_values_and_arguments(tmp_path):
     assert_clean_error(run("frobnicate"), "frobnicate")
     assert not (tmp_path / "a.csv").exists()
     assert_clean_error(run("train-all", "--models", "rnn", "--out-dir", tmp_path), "rnn")
+    # Checked before the work: evaluate once simulated its data first (progress lines, then
+    # the error); disturb named the load as load_g.
+    assert_clean_error(run("evaluate", "--weights", tmp_path / "nosuch.json", "--repeats", 1),
+                       "nosuch.json")
+    assert_clean_error(run("disturb", "--load-g", -1), "--load-g -1")
     for k in (-1, 1):  # a 1-step rollout is stage 1's loss: it once switched the term off
         for option in ("--rollout-fresh-steps", "--rollout-held-steps"):
             assert_clean_error(run("train", "--model", "fc", "--data", tmp_path / "none.csv",
