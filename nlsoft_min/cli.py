@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nlsoft_min import data, deploy, experiments, footprint, golden, mpvm
-from nlsoft_min.controller import ControllerConfig
+from nlsoft_min.controller import MAX_HORIZON, ControllerConfig
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import bench, plant_params, track
 from nlsoft_min.files import (
@@ -129,10 +129,6 @@ def _repeats(value):
 
 
 OUTPUT_FILES = ("json", "csv", "plot", "markdown")  # file options whose folder must exist
-# Longest prediction horizon the host commands take: 8.3 s at 120 Hz, already far past
-# the twin's response (N = 12 sees 90 % of it); the cost's (N n, N n) weight matrix is
-# 72 MB there, and a larger N asked for memory this machine does not have.
-MAX_HORIZON = 1000
 
 
 def _file_options(args):

@@ -55,6 +55,14 @@ START_TOLERANCE_RAD = 1e-6
 # a PC, N = 12, results.md) take 73 ms, nine control periods at 120 Hz, already no
 # real-time loop; a golden file asking 1e9 hung `golden verify` (a sweep found it).
 MAX_ITERATIONS = 100
+# Longest prediction horizon N: 8.3 s at 120 Hz, far past the twin's response (N = 12
+# sees 90 % of it); the cost's (N n, N n) weight matrix is 72 MB there, and a GRU step
+# took 0.06 s on a PC. Most free moves Nc: the paper's stencil with shared evaluations runs
+# N (1 + 2 C^2) rows for C = Nc m controls, 0.8 M rows (167 MB in float64) at N = 1000 and
+# Nc = 10; at N = 100, Nc = 50 took 5.3 s a step. Unbounded, N = 1e6 asked numpy for
+# 65 TiB (a sweep found it). The rig used Nc = 1.
+MAX_HORIZON = 1000
+MAX_MOVES = 10
 
 
 @dataclass
@@ -106,6 +114,9 @@ class ControllerConfig:
                              f"N={self.N}")
         if not 1 <= self.Nc <= self.N:
             raise InputError(f"need 1 <= Nc <= N, got Nc={self.Nc} N={self.N}")
+        for name, most in (("N", MAX_HORIZON), ("Nc", MAX_MOVES)):
+            if getattr(self, name) > most:
+                raise InputError(f"{name} = {getattr(self, name)}: need at most {most}")
         if self.mode not in MODES:
             raise InputError(f"derivative mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if not 1 <= self.iterations <= MAX_ITERATIONS:
@@ -176,6 +187,9 @@ class Controller:
         # The reference must lie where the model was trained: its output range.
         self.ref_lo = np.concatenate((model.y_offset - model.y_scale,) * c.N)  # (N*n,)
         self.ref_hi = np.concatenate((model.y_offset + model.y_scale,) * c.N)
+        if not (all(np.isfinite(self.ref_lo)) and all(np.isfinite(self.ref_hi))):
+            raise InputError("the model's output range y_offset -/+ y_scale overflows its "
+                             "floats: no reference could be checked against it")
         self.S_list = control_selections(model, c.N, c.Nc)  # dx_j/dU through tau, constant
         self.U = None  # the state starts at reset
         self.fault = None
@@ -188,7 +202,7 @@ class Controller:
         if (u0 is None or y0 is None or u0.shape != (M_INPUTS,) or y0.shape != (N_OUTPUTS,)
                 or not (np.all(np.isfinite(u0)) and np.all(np.isfinite(y0)))):
             raise InputError(f"reset needs finite u0_rad ({M_INPUTS},) and y0_mm "
-                             f"({N_OUTPUTS},), got {u0!r} and {y0!r}")
+                             f"({N_OUTPUTS},), got {_shown(u0_rad)} and {_shown(y0_mm)}")
         for i in range(M_INPUTS):  # the pose the plant is in: moved, it would jump at step 1
             lo = max(c.u_min_rad[i], c.b_rad[i] - 0.5 * c.r_rad[i])  # a limit or a pole
             hi = min(c.u_max_rad[i], c.b_rad[i] + 0.5 * c.r_rad[i])
@@ -238,6 +252,8 @@ class Controller:
             Y, X = self._predict(U.reshape((1, U.shape[0])), l)
             D, d2 = horizon_derivatives(self.model, X, c.Nc, c.mode, c.eps, self.S_list)
             J, g, H = self.terms.cost_gradient_hessian(Y[0], ref, D, d2, U, self.u_last)
+            if not (math.isfinite(J) and all(np.isfinite(g)) and np.all(np.isfinite(H))):
+                return self._hold("solver")  # e.g. a stencil step eps whose square underflows
             U, J, best, Yc = newton_iteration(U, J, g, H, self._evaluator(l, ref), self.lo,
                                               self.hi)
             y_next = (Yc[best] if best >= 0 else Y[0])[:N_OUTPUTS]

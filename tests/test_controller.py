@@ -14,7 +14,7 @@ from nlsoft_min.controller import MAX_WEIGHT, Controller, ControllerConfig
 from nlsoft_min.derivatives import MODES
 from nlsoft_min.errors import InputError
 from nlsoft_min.experiments import run_path
-from nlsoft_min.model import N_OUTPUTS, W_SENSORS
+from nlsoft_min.model import N_OUTPUTS, W_SENSORS, model_from_dict, model_to_dict
 from nlsoft_min.plant import PlantParams, SoftActuator
 
 OFFSET_MM = np.array([0.0, 1.0, 1.0])  # the held reference: neutral point + this [mm]
@@ -115,6 +115,7 @@ BAD_WEIGHTS = [  # Q or Lambda of Eq. (cost) that ControllerConfig refuses, with
 BAD_COUNTS = [  # horizons, iterations, barrier strength and stencil step that are refused
     {"N": "abc"}, {"N": 2.5}, {"N": True}, {"N": None}, {"Nc": "1"}, {"iterations": 1.5},
     {"N1": float("inf")}, {"iterations": 0}, {"iterations": 101}, {"iterations": 10**9},
+    {"N": 1001}, {"N": 10**6}, {"Nc": 11},  # N = 1e6 once asked numpy for 65 TiB
     {"s": None}, {"s": -1.0}, {"s": float("nan")},
     {"eps": "1e-3"}, {"eps": 0.0}, {"eps": float("inf")}, {"s": 1e13},
 ]
@@ -272,6 +273,31 @@ def test_reset_refuses_non_finite_start():
         ctl.reset([np.nan, 0.0], Y0)
     with pytest.raises(InputError):
         ctl.reset(U0, [0.0, np.inf, 0.0])
+    with pytest.raises(InputError) as e:  # once six lines, showing the converted array
+        ctl.reset(U0, np.zeros(100))
+    assert "\n" not in str(e.value) and str(e.value).endswith("and array([" + "0., " * 99 + "0.])")
+
+
+def test_an_output_range_beyond_the_floats_is_refused():
+    """y_offset + y_scale of 3e38 each overflow float32: the reference check's bound was
+    inf, and an infinite reference passed it without a fault."""
+    doc = model_to_dict(GRU)
+    doc["normalisation"]["y_offset_mm"] = [3e38] * 3
+    doc["normalisation"]["y_scale_mm"] = [3e38] * 3
+    model = model_from_dict(doc, "huge", dtype=np.float32)
+    with pytest.raises(InputError, match="output range"):
+        Controller(model)
+
+
+@pytest.mark.parametrize("mode", ["stencil", "stencil-shared"])
+def test_a_stencil_step_too_small_for_the_floats_is_a_solver_fault(mode):
+    """eps = 1e-200: eps^2 underflows, d2 is 0/0 and H NaN; the step held the command
+    without a fault."""
+    ctl = Controller(GRU, ControllerConfig(mode=mode, eps=1e-200))
+    ctl.reset(U0, Y0)
+    u = ctl.step(np.full(W_SENSORS, 0.5), np.tile(Y0 + 1.0, (ctl.config.N, 1)))
+    assert ctl.fault == "solver" and ctl.fault_counts["solver"] == 1
+    assert np.array_equal(u, ctl.u_last) and np.all(np.isfinite(u))
 
 
 # ---------------------------------------------------------------- arbitrary inputs
