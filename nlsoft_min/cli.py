@@ -648,8 +648,7 @@ def cmd_golden(args) -> int:
         return 0
     if args.steps is not None:
         _positive("--steps", args.steps)
-    report = golden.verify(args.files or None, args.steps, tuple(args.runtimes),
-                           log=_log, max_horizon=MAX_HORIZON)
+    report = golden.verify(args.files or None, args.steps, tuple(args.runtimes), log=_log)
     _write_json(args.json, report)
     keys = ("files", "max_abs_du_rad", "step_max_abs_du_rad", "float32_step_max_abs_du_rad",
             "float32_free_max_abs_du_rad", "passed")

@@ -144,9 +144,9 @@ def record(out_dir=GOLDEN_DIR, weights_dir=ROOT / "weights", log=None) -> list:
     return written
 
 
-def read(path, max_horizon: int | None = None) -> dict:
-    """A golden file, checked enough to replay; InputError naming it otherwise (also for
-    a horizon N over ``max_horizon``, where the command line draws the line)."""
+def read(path) -> dict:
+    """A golden file, checked enough to replay; InputError naming it otherwise (its
+    settings as ControllerConfig checks them: N at most controller.MAX_HORIZON, say)."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -169,8 +169,6 @@ def read(path, max_horizon: int | None = None) -> dict:
         recorded = ControllerConfig(**settings(config))
     except (InputError, TypeError, ValueError) as e:
         raise InputError(f"{path}: config: {e}") from None
-    if max_horizon is not None and recorded.N > max_horizon:  # Q (N n, N n): 72 N^2 B
-        raise InputError(f"{path}: config: N = {recorded.N}: at most {max_horizon}")
     if recorded.Nc != 1:  # set_recorded_state needs it
         raise InputError(f"{path}: config: Nc = {recorded.Nc}: a golden recording needs "
                          "Nc = 1 (its warm start is not recorded)")
@@ -367,9 +365,8 @@ def recorded_files() -> list:
 
 
 def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: bool = True,
-           log=None, max_horizon: int | None = None) -> dict:
-    """Replay golden files through the runtimes; the JSON of ``nlsoft-min golden verify``
-    (files with a horizon over ``max_horizon`` refused, see ``read``)."""
+           log=None) -> dict:
+    """Replay golden files through the runtimes; the JSON of ``nlsoft-min golden verify``."""
     files = recorded_files() if files is None else [Path(f) for f in files]
     if not files:
         raise InputError(f"{GOLDEN_DIR}: no golden files: run nlsoft-min golden record")
@@ -380,7 +377,7 @@ def verify(files=None, steps: int | None = None, runtimes=RUNTIMES, float32: boo
     for f in files:  # the report keys its episodes by file name
         if names.count(f.name) > 1:
             raise InputError(f"{f}: another golden file given has the name {f.name}")
-    docs = {f.name: read(f, max_horizon) for f in files}
+    docs = {f.name: read(f) for f in files}
     episodes = {name: {"model": d["model"], "mode": d["mode"],
                        "steps": len(d["sensors"][:steps]), "max_abs_du_rad": {}}
                 for name, d in docs.items()}

@@ -23,6 +23,7 @@ from helpers import ONE_AT_A_TIME
 
 from nlsoft_min import golden
 from nlsoft_min.derivatives import MODES
+from nlsoft_min.model import N_OUTPUTS, RecursiveModel, model_to_dict
 
 FILES = [golden.GOLDEN_DIR / f"{m}_{mode}.json" for m in golden.MODELS for mode in MODES]
 MP_STEPS = 40  # MicroPython replays every episode this far in the suite (213 s here)
@@ -242,7 +243,7 @@ def _broken(doc, case):
     ("beyond float32", "b.json: 'u0_rad' holds a value beyond float32's range (+/-3.4e38) in "
                        "row 1"),  # once 8 lines of numpy warnings, not naming the file
     ("carry_state weights", "b.json: weights: a carry_state model"),  # once without the file
-    ("horizon beyond memory", "b.json: config: N = 1000000: at most 1000"),  # a traceback once
+    ("horizon beyond memory", "b.json: config: N = 1000000: need at most 1000"),  # a traceback once
     ("start beyond the limits", "b.json: reset: u0_rad [100.0, 100.0]"),  # once without the file
     ("steps as text", "371 recorded steps, but 'steps' says '371'"),  # once '371' looked as 371
     ("endless iterations", "b.json: config: iterations = 1000000000: need 1 to 100"),  # hung once
@@ -273,9 +274,15 @@ def test_a_golden_file_nested_too_deeply_is_one_error_line(tmp_path):
 @ONE_AT_A_TIME  # one interpreter per core
 def test_a_replay_that_raises_under_micropython_says_why(tmp_path, docs):
     """An exception in MicroPython's asyncio task used to vanish: the episode was only
-    "missing". Now it is named, with the error, and the other files are replayed."""
-    doc = json.loads(json.dumps(docs["fc_backprop.json"]))
-    doc["config"]["N"] = doc["config"]["N2"] = 3000  # its (N n, N n) Q: 324 MB under purenp
+    "missing". Now it is named, with the error, and the other files are replayed. The
+    exception: the paper's stencil over all p = 5,011 inputs of an FC with n_d = d_d =
+    1000, whose (2 p N, p) rows are 7.2e8 numbers, more than the interpreter's memory (a
+    horizon N = 3000 did it before ControllerConfig refused N over 1000)."""
+    doc = json.loads(json.dumps(docs["fc_stencil.json"]))
+    wide = RecursiveModel("fc", n_d=1000, d_d=1000, seed=0)
+    wide.set_normalisation(np.zeros(wide.p), np.ones(wide.p), np.array(doc["y0_mm"]),
+                           np.full(N_OUTPUTS, 100.0))  # every reference inside its range
+    doc["weights"] = model_to_dict(wide)
     big = tmp_path / "big.json"
     big.write_text(json.dumps(doc))
     report = golden.verify([big, FILES[0]], steps=1, runtimes=("micropython-mp",),
