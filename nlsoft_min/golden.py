@@ -51,6 +51,7 @@ from nlsoft_min.model import (
     load_model,
     model_from_dict,
     model_to_dict,
+    reject_constant,
 )
 from nlsoft_min.plant import DT_S
 from nlsoft_min.trajectories import Y0_PER_Y2, eight
@@ -149,7 +150,7 @@ def read(path) -> dict:
     settings as ControllerConfig checks them: N at most controller.MAX_HORIZON, say)."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_text(), parse_constant=reject_constant)
     except OSError as e:
         raise InputError(f"{path}: cannot read golden file ({e.strerror})") from None
     except ValueError as e:

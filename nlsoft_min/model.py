@@ -249,7 +249,7 @@ def load_model(path, dtype=np.float64) -> RecursiveModel:
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a weights file (not text)") from None
     try:
-        doc = json.loads(text, parse_constant=_reject_constant)
+        doc = json.loads(text, parse_constant=reject_constant)
     except ValueError as e:
         raise InputError(f"{path}: not valid JSON ({e})") from None
     except RecursionError:
@@ -257,8 +257,10 @@ def load_model(path, dtype=np.float64) -> RecursiveModel:
     return model_from_dict(doc, path, dtype)
 
 
-def _reject_constant(name):
-    raise ValueError(f"{name} is not allowed in a weights file")
+def reject_constant(name):
+    """json's parse_constant: NaN and Infinity are not JSON, and MicroPython's json (the
+    board's) cannot read them."""
+    raise ValueError(f"{name} is not JSON, and MicroPython's json cannot read it")
 
 
 def _need(doc, key, kind, where):

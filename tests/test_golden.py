@@ -202,6 +202,10 @@ def _broken(doc, case):
         doc["sensors"][3][2] = None
     elif case == "nan sensor":
         doc["sensors"][3][2] = float("nan")  # json.dumps writes NaN, json.loads reads it
+    elif case == "nan in provenance":  # read once took it; the board's json cannot
+        doc["weights"]["provenance"]["l2_mm"] = float("nan")
+    elif case == "inf sensor":
+        doc["sensors"][3][2] = "1e999"  # written bare below: JSON that both read as inf
     elif case == "text sensor":
         doc["sensors"][3][2] = "0.5"
     elif case == "true command":
@@ -234,7 +238,11 @@ def _broken(doc, case):
     ("cut down", "5 recorded steps, but 'steps' says 371"),
     ("bad weights", "b.json: weights"),
     ("null sensor", "'sensors' is not an array of numbers"),
-    ("nan sensor", "'sensors' holds a value that is not a finite number (NaN, or beyond "
+    ("nan sensor", "b.json: not valid JSON (NaN is not JSON, and MicroPython's json cannot "
+                   "read it)"),
+    ("nan in provenance", "b.json: not valid JSON (NaN is not JSON, and MicroPython's json "
+                          "cannot read it)"),
+    ("inf sensor", "'sensors' holds a value that is not a finite number (NaN, or beyond "
                    "float64) in row 3"),
     ("text sensor", "'sensors' is not an array of numbers"),
     ("true command", "'u_rad' is not an array of numbers"),
@@ -250,7 +258,7 @@ def _broken(doc, case):
 ])
 def test_a_broken_golden_file_is_one_error_line(tmp_path, docs, case, message):
     path = tmp_path / "b.json"
-    path.write_text(json.dumps(_broken(docs["gru_chain.json"], case)))
+    path.write_text(json.dumps(_broken(docs["gru_chain.json"], case)).replace('"1e999"', "1e999"))
     done = cli("golden", "verify", str(path), "--runtimes", "nlsoft_min", "--steps", "3")
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert message in done.stderr, done.stderr

@@ -48,7 +48,7 @@ HOST_ONLY = {  # nlsoft_min functions that never run on the board, and why
         "RecursiveModel.astype": "the host's float32 copy",
         "model_to_dict": "writing weights (training)",
         "save_model": "writing weights (training)",
-        "_reject_constant": "CPython's json accepts NaN; MicroPython's rejects it itself",
+        "reject_constant": "CPython's json accepts NaN; MicroPython's rejects it itself",
         "fit_normalisation": "training",
         "describe": "host report",
     },

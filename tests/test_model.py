@@ -215,7 +215,7 @@ def test_nan_truncated_missing_and_binary_files_are_rejected(tmp_path):
     doc["layers"][0]["params"]["bias"][3] = float("nan")
     nan_path = tmp_path / "nan2.json"
     nan_path.write_text(json.dumps(doc))  # Python writes the bare token NaN
-    with pytest.raises(InputError, match="NaN is not allowed"):
+    with pytest.raises(InputError, match="NaN is not JSON"):
         load_model(nan_path)
     with pytest.raises(InputError, match="cannot read"):
         load_model(tmp_path / "absent.json")
