@@ -726,8 +726,7 @@ def cmd_hil(args) -> int:
                           args.seconds, args.seed, _config(args), args.rate, log=_log)
     if args.csv:
         _write_text(args.csv, run_csv(result))
-    if "-" not in (args.csv, args.json):  # standard output is free: the report as one line
-        print(json.dumps(doc))
+    print(json.dumps(doc))
     _write_json(args.json, doc)
     return _hil_verdict(doc)
 
@@ -963,8 +962,10 @@ def main(argv=None) -> int:
     if extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     _json_stdout = sys.stdout
-    # With --json -, standard output carries the JSON alone (it parses); summaries to stderr.
-    summary = sys.stderr if getattr(args, "json", None) == "-" else sys.stdout
+    # With --json - or --csv -, standard output carries that file alone (it parses);
+    # summaries go to stderr.
+    to_stdout = (getattr(args, "json", None), getattr(args, "csv", None))
+    summary = sys.stderr if "-" in to_stdout else sys.stdout
     try:
         _check_common(args)
         with contextlib.redirect_stdout(summary):

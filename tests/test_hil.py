@@ -362,16 +362,20 @@ def test_hil_fails_when_the_board_stops_on_its_own(tmp_path, capsys):
 
 
 def test_hil_standard_output_carries_one_thing(capsys):
-    """--csv - gives a CSV alone and --json - the report once; it used to print the
-    report's line after the CSV, and the report twice."""
+    """--csv - gives the CSV alone on stdout and the report's line on stderr (the line
+    used to follow the CSV on stdout); --json - the indented report alone."""
     run = ["hil", "--simulate-device", "--seconds", "1.5", "--rate", "0"]
     assert cli.main(run + ["--csv", "-"]) == 0
-    lines = capsys.readouterr().out.splitlines()
+    out, err = capsys.readouterr()
+    lines = out.splitlines()
     assert lines[0].startswith("t,ref_y0,")
     assert all(len(np.array(line.split(","), dtype=float)) == 12 for line in lines[1:])
+    line = json.loads(err.strip().splitlines()[-1])
+    assert line["steps"] == len(lines) - 1 > 100 and line["fresh_commands"] == line["steps"]
     assert cli.main(run + ["--json", "-"]) == 0
-    doc = json.loads(capsys.readouterr().out)  # one document, nothing else
-    assert doc["steps"] == len(lines) - 1 > 100 and doc["fresh_commands"] == doc["steps"]
+    out, err = capsys.readouterr()
+    doc = json.loads(out)  # one document, nothing else; its line on stderr
+    assert doc == json.loads(err.strip().splitlines()[-1]) and doc["steps"] == line["steps"]
 
 
 def test_hil_on_the_simulated_device_equals_in_process_control(tmp_path, capsys):
