@@ -63,6 +63,10 @@ MAX_ITERATIONS = 100
 # 65 TiB (a sweep found it). The rig used Nc = 1.
 MAX_HORIZON = 1000
 MAX_MOVES = 10
+# Smallest stencil step eps: the round-off of the stencil's d2y/dU2 grows as 1e-16 / eps^2
+# in float64 (docs/controller.md, "Derivative modes"), 1e-4 of it here; eps = 1e-12 gave
+# commands that ignored the reference, eps = 1e-200 a NaN Hessian (a sweep found both).
+EPS_MIN = 1e-6
 
 
 @dataclass
@@ -109,6 +113,9 @@ class ControllerConfig:
             setattr(self, name, v)
         if self.s > MAX_WEIGHT:
             raise InputError(f"s = {self.s!r}: need at most {MAX_WEIGHT:g}")
+        if self.eps < EPS_MIN:
+            raise InputError(f"eps = {self.eps!r}: need at least {EPS_MIN:g} (the stencil's "
+                             "second derivative would be round-off)")
         if not 1 <= self.N1 <= self.N2 <= self.N:
             raise InputError(f"need 1 <= N1 <= N2 <= N, got N1={self.N1} N2={self.N2} "
                              f"N={self.N}")
@@ -253,7 +260,7 @@ class Controller:
             D, d2 = horizon_derivatives(self.model, X, c.Nc, c.mode, c.eps, self.S_list)
             J, g, H = self.terms.cost_gradient_hessian(Y[0], ref, D, d2, U, self.u_last)
             if not (math.isfinite(J) and all(np.isfinite(g)) and np.all(np.isfinite(H))):
-                return self._hold("solver")  # e.g. a stencil step eps whose square underflows
+                return self._hold("solver")  # e.g. a stencil step h whose square underflows
             U, J, best, Yc = newton_iteration(U, J, g, H, self._evaluator(l, ref), self.lo,
                                               self.hi)
             y_next = (Yc[best] if best >= 0 else Y[0])[:N_OUTPUTS]

@@ -191,9 +191,9 @@ def read(path) -> dict:
         if a.shape != shape:
             raise InputError(f"{path}: '{key}' has shape {a.shape}, expected {shape}")
         rows = a.reshape(len(a), -1)  # (T, width); a 1-D array: one value per row
-        if not np.all(np.isfinite(a)):
-            raise InputError(f"{path}: '{key}' holds a value that is not a finite number "
-                             f"(NaN, or beyond float64) in row {_first_row(~np.isfinite(rows))}")
+        if not np.all(np.isfinite(a)):  # NaN and Infinity are refused as JSON is read
+            raise InputError(f"{path}: '{key}' holds a number beyond float64's range in row "
+                             f"{_first_row(~np.isfinite(rows))}")
         if np.any(np.abs(a) > FLOAT32_MAX):  # verify replays it in float32 too
             raise InputError(f"{path}: '{key}' holds a value beyond float32's range "
                              f"(+/-3.4e38) in row {_first_row(np.abs(rows) > FLOAT32_MAX)}")

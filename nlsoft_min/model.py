@@ -366,6 +366,10 @@ def model_from_dict(doc, path, dtype=np.float64) -> RecursiveModel:
         if np.any(scale < FLOAT32_TINY):
             raise InputError(f"{path}: normalisation.{key}: scales must be positive (at "
                              f"least {FLOAT32_TINY:.3g}, float32's smallest normal number)")
+    for i in range(N_OUTPUTS):  # the output range, where the controller checks references
+        if abs(float(arrays[2][i])) + float(arrays[3][i]) > FLOAT32_MAX:
+            raise InputError(f"{path}: normalisation: y_offset_mm -/+ y_scale_mm of output {i} "
+                             f"reaches beyond float32's range (+/-{FLOAT32_MAX:.3g})")
     model.set_normalisation(*arrays)
     count = _need(doc, "n_params", int, path)
     if count != model.n_params:

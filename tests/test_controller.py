@@ -118,6 +118,7 @@ BAD_COUNTS = [  # horizons, iterations, barrier strength and stencil step that a
     {"N": 1001}, {"N": 10**6}, {"Nc": 11},  # N = 1e6 once asked numpy for 65 TiB
     {"s": None}, {"s": -1.0}, {"s": float("nan")},
     {"eps": "1e-3"}, {"eps": 0.0}, {"eps": float("inf")}, {"s": 1e13},
+    {"eps": 1e-12}, {"eps": 1e-200},  # once accepted: commands blind to the reference, NaN H
 ]
 
 
@@ -226,6 +227,11 @@ def test_step_before_reset_is_refused():
         Controller(GRU).step(OBS0.sensors, np.tile(Y0, (ControllerConfig().N, 1)))
 
 
+def test_the_bounds_themselves_are_taken():
+    c = ControllerConfig(N=1000, Nc=10, eps=1e-6, iterations=100)
+    assert (c.N, c.Nc, c.eps, c.iterations) == (1000, 10, 1e-6, 100)
+
+
 def test_whole_numbers_of_any_type_become_ints():
     c = ControllerConfig(N=np.int64(6), Nc=2.0, iterations=np.float64(3))
     assert (c.N, c.N2, c.Nc, c.iterations) == (6, 6, 2, 3)
@@ -280,24 +286,38 @@ def test_reset_refuses_non_finite_start():
 
 def test_an_output_range_beyond_the_floats_is_refused():
     """y_offset + y_scale of 3e38 each overflow float32: the reference check's bound was
-    inf, and an infinite reference passed it without a fault."""
+    inf, and an infinite reference passed it without a fault. A weights file is refused
+    as it is read (in float64 too: the board reads it in float32); a model set up in
+    memory, by the controller."""
     doc = model_to_dict(GRU)
     doc["normalisation"]["y_offset_mm"] = [3e38] * 3
     doc["normalisation"]["y_scale_mm"] = [3e38] * 3
-    model = model_from_dict(doc, "huge", dtype=np.float32)
-    with pytest.raises(InputError, match="output range"):
+    for dtype in (np.float64, np.float32):
+        with pytest.raises(InputError, match=r"^huge: normalisation: y_offset_mm -/\+ "
+                                             r"y_scale_mm of output 0 reaches beyond"):
+            model_from_dict(doc, "huge", dtype=dtype)
+    model = GRU.astype(np.float32)
+    model.set_normalisation(model.x_offset, model.x_scale, [3e38] * 3, [3e38] * 3)
+    with np.errstate(over="ignore"), pytest.raises(InputError, match="output range"):
         Controller(model)
 
 
 @pytest.mark.parametrize("mode", ["stencil", "stencil-shared"])
 def test_a_stencil_step_too_small_for_the_floats_is_a_solver_fault(mode):
-    """eps = 1e-200: eps^2 underflows, d2 is 0/0 and H NaN; the step held the command
-    without a fault."""
-    ctl = Controller(GRU, ControllerConfig(mode=mode, eps=1e-200))
+    """Servo inputs scaled by 1e-30 (a weights file may hold scales down to 1.2e-38): in
+    float32 the stencil's raw step h = eps * 1e-30 squares to 0, d2 is 0/0 and H NaN;
+    the step used to hold the command without a fault."""
+    model = GRU.astype(np.float32)
+    x_scale = model.x_scale.copy()
+    x_scale[:2] = 1e-30
+    model.set_normalisation(model.x_offset, x_scale, model.y_offset, model.y_scale)
+    ctl = Controller(model, ControllerConfig(mode=mode))
     ctl.reset(U0, Y0)
-    u = ctl.step(np.full(W_SENSORS, 0.5), np.tile(Y0 + 1.0, (ctl.config.N, 1)))
+    start = ctl.u_last.copy()  # the start pose, moved inside the limits' margins
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = ctl.step(np.full(W_SENSORS, 0.5), np.tile(Y0 + 1.0, (ctl.config.N, 1)))
     assert ctl.fault == "solver" and ctl.fault_counts["solver"] == 1
-    assert np.array_equal(u, ctl.u_last) and np.all(np.isfinite(u))
+    assert np.array_equal(u, start)
 
 
 # ---------------------------------------------------------------- arbitrary inputs

@@ -201,7 +201,7 @@ def _broken(doc, case):
     elif case == "null sensor":
         doc["sensors"][3][2] = None
     elif case == "nan sensor":
-        doc["sensors"][3][2] = float("nan")  # json.dumps writes NaN, json.loads reads it
+        doc["sensors"][3][2] = float("nan")  # json.dumps writes the token NaN
     elif case == "nan in provenance":  # read once took it; the board's json cannot
         doc["weights"]["provenance"]["l2_mm"] = float("nan")
     elif case == "inf sensor":
@@ -242,8 +242,7 @@ def _broken(doc, case):
                    "read it)"),
     ("nan in provenance", "b.json: not valid JSON (NaN is not JSON, and MicroPython's json "
                           "cannot read it)"),
-    ("inf sensor", "'sensors' holds a value that is not a finite number (NaN, or beyond "
-                   "float64) in row 3"),
+    ("inf sensor", "'sensors' holds a number beyond float64's range in row 3"),
     ("text sensor", "'sensors' is not an array of numbers"),
     ("true command", "'u_rad' is not an array of numbers"),
     ("integer beyond float", "'u0_rad' is not an array of numbers"),
@@ -284,7 +283,7 @@ def test_a_replay_that_raises_under_micropython_says_why(tmp_path, docs):
     """An exception in MicroPython's asyncio task used to vanish: the episode was only
     "missing". Now it is named, with the error, and the other files are replayed. The
     exception: the paper's stencil over all p = 5,011 inputs of an FC with n_d = d_d =
-    1000, whose (2 p N, p) rows are 7.2e8 numbers, more than the interpreter's memory (a
+    1000, whose (2 p N, p) rows are 6.0e8 numbers, more than the interpreter's memory (a
     horizon N = 3000 did it before ControllerConfig refused N over 1000)."""
     doc = json.loads(json.dumps(docs["fc_stencil.json"]))
     wide = RecursiveModel("fc", n_d=1000, d_d=1000, seed=0)
