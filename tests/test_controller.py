@@ -118,7 +118,7 @@ BAD_COUNTS = [  # horizons, iterations, barrier strength and stencil step that a
     {"N": 1001}, {"N": 10**6}, {"Nc": 11},  # N = 1e6 once asked numpy for 65 TiB
     {"s": None}, {"s": -1.0}, {"s": float("nan")},
     {"eps": "1e-3"}, {"eps": 0.0}, {"eps": float("inf")}, {"s": 1e13},
-    {"eps": 1e-12}, {"eps": 1e-200},  # once accepted: commands blind to the reference, NaN H
+    {"eps": 1e-5}, {"eps": 1e-12}, {"eps": 1e-200},  # once taken: 10-22 mm in float32, NaN H
 ]
 
 
@@ -228,8 +228,8 @@ def test_step_before_reset_is_refused():
 
 
 def test_the_bounds_themselves_are_taken():
-    c = ControllerConfig(N=1000, Nc=10, eps=1e-6, iterations=100)
-    assert (c.N, c.Nc, c.eps, c.iterations) == (1000, 10, 1e-6, 100)
+    c = ControllerConfig(N=1000, Nc=10, eps=1e-4, iterations=100)
+    assert (c.N, c.Nc, c.eps, c.iterations) == (1000, 10, 1e-4, 100)
 
 
 def test_whole_numbers_of_any_type_become_ints():

@@ -62,10 +62,12 @@ MAX_ITERATIONS = 100
 # 65 TiB (a sweep found it). The rig used Nc = 1.
 MAX_HORIZON = 1000
 MAX_MOVES = 10
-# Smallest stencil step eps: the round-off of the stencil's d2y/dU2 grows as 1e-16 / eps^2
-# in float64 (docs/controller.md, "Derivative modes"), 1e-4 of it here; eps = 1e-12 gave
-# commands that ignored the reference, eps = 1e-200 a NaN Hessian (a sweep found both).
-EPS_MIN = 1e-6
+# Smallest stencil step eps. The stencil's d2y/dU2 carries round-off of ~1e-7 / eps^2 in
+# float32, the board's precision (docs/controller.md, "Derivative modes"): with the
+# paper's stencil in float32 the Eight (10 s, seed 0) scored 2.24 / 1.87 mm (FC / GRU)
+# at 1e-4 and 17.7 / 10.5 mm at 1e-5; float64 held 2.68 / 1.94 mm down to 1e-6.
+# (eps = 1e-200 gave a NaN Hessian, 1e-12 float64 commands blind to the reference.)
+EPS_MIN = 1e-4
 
 
 class ControllerConfig:
