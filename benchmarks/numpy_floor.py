@@ -564,11 +564,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="twin seed")
     ap.add_argument("--seconds", type=float, default=None,
                     help="length of the Eight [s]; default the path's own (20 s)")
-    args = ap.parse_args()
-    try:
-        run(args)
-    except InputError as e:
-        raise SystemExit(f"numpy_floor.py: {e}") from None
+    ap.run(run)
 
 
 def run(args) -> None:

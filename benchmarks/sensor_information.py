@@ -250,11 +250,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
                     help="twin seeds of the closed-loop runs")
     ap.add_argument("--json", help="write the report here")
-    args = ap.parse_args()
-    try:
-        run(args)
-    except InputError as e:
-        raise SystemExit(f"sensor_information.py: {e}") from None
+    ap.run(run)
 
 
 def run(args) -> None:

@@ -66,6 +66,15 @@ class OneLineParser(argparse.ArgumentParser):
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         sys.exit(2)
 
+    def run(self, work) -> None:
+        """Parse the command line and call ``work(args)``; an InputError from it ends the
+        script with one line naming the script (exit status 1)."""
+        args = self.parse_args()
+        try:
+            work(args)
+        except InputError as e:
+            raise SystemExit(f"{self.prog}: {e}") from None
+
 
 def _log(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
@@ -216,9 +225,10 @@ def _train_config(args) -> TrainConfig:
     for name in ("epochs", "rollout_epochs", "folds"):
         _positive("--" + name.replace("_", "-"), getattr(args, name))
     for name in ("rollout_fresh_steps", "rollout_held_steps"):
-        if getattr(args, name) < 0 or getattr(args, name) == 1:  # 1 step: stage 1's loss
-            raise InputError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be 0 "
-                             "(off) or at least 2 (one step is the teacher-forced loss)")
+        K = getattr(args, name)
+        if K < 0 or K == 1:  # one step is stage 1's loss
+            raise InputError(f"--{name.replace('_', '-')} {K}: must be 0 (off) or at least 2 "
+                             "(one step is the teacher-forced loss)")
     return TrainConfig(epochs=args.epochs, rollout_fresh_steps=args.rollout_fresh_steps,
                        rollout_held_steps=args.rollout_held_steps,
                        rollout_epochs=args.rollout_epochs,
